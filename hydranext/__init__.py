@@ -1,0 +1,1 @@
+"""Package placeholder; see DESIGN section 2."""
