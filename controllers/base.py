@@ -283,6 +283,7 @@ class Tracker(ABC):
 
     def reset(self) -> None:
         """Forget internal state (integrators, warm starts) before a new episode."""
+        return None
 
     @abstractmethod
     def _track(self, state: np.ndarray, reference: ReferenceTrajectory) -> TrackerOutput:
