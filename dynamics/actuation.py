@@ -67,7 +67,9 @@ class Control:
         values = np.asarray(values, dtype=float)
         if values.shape != (3,):
             raise ValueError(f"control array must have shape (3,), got {values.shape}")
-        return cls(int(round(values[0])) if values[0] in (0.0, 1.0) else values[0], *values[1:])
+        if values[0] not in (0.0, 1.0):
+            raise ValueError(f"brake must be 0 or 1, got {values[0]!r}")
+        return cls(int(values[0]), float(values[1]), float(values[2]))
 
 
 def validate_controls(name: str, controls: np.ndarray) -> np.ndarray:

@@ -62,12 +62,17 @@ def _check_array(name: str, value: Any, last_dim: int | None = None) -> None:
     shape = tuple(value.shape)
     if last_dim is not None and (len(shape) == 0 or shape[-1] != last_dim):
         raise ValueError(f"{name} must have last axis of size {last_dim}, got shape {shape}")
-    finite = np.isfinite(value).all() if isinstance(value, np.ndarray) else value.isfinite().all()
+    if isinstance(value, np.ndarray):
+        finite = np.isfinite(value).all()
+    else:
+        finite = value.detach().isfinite().all()
     if not bool(finite):
         raise ValueError(f"{name} contains NaN or infinity")
 
 
 def _check_wheel_angle(name: str, wheel_angle: Any) -> None:
+    if not isinstance(wheel_angle, np.ndarray):
+        wheel_angle = wheel_angle.detach()
     size = wheel_angle.size if isinstance(wheel_angle, np.ndarray) else wheel_angle.numel()
     largest = float(abs(wheel_angle).max()) if size else 0.0
     if largest >= math.pi / 2:
