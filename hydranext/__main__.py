@@ -1,0 +1,7 @@
+"""``python -m hydranext``."""
+
+import sys
+
+from hydranext.cli import main
+
+sys.exit(main())

@@ -1,0 +1,36 @@
+"""The ``hydranext`` command line."""
+
+import json
+
+import pytest
+
+from controllers.registry import TRACKER_NAMES, make_tracker
+from hydranext.cli import main
+
+
+def test_pending_commands_say_so(capsys):
+    assert main(["eval", "--policy", "expert"]) == 2
+    assert "not yet available" in capsys.readouterr().err
+
+
+def test_bench_trackers_writes_json(tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    assert (
+        main(["bench", "trackers", "--trackers", "pid", "--repeats", "1", "--json", str(out)]) == 0
+    )
+    data = json.loads(out.read_text())
+    for key in (
+        "lateral_error_mean_m",
+        "lateral_error_max_m",
+        "speed_error_mean_mps",
+        "solve_ms_median",
+        "solve_ms_p95",
+    ):
+        assert key in data["pid"]
+    assert "lane_change" in capsys.readouterr().out
+
+
+def test_unknown_tracker_is_named():
+    with pytest.raises(ValueError, match="nonsense"):
+        make_tracker("nonsense")
+    assert "mpc-osqp" in TRACKER_NAMES
