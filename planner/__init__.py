@@ -1,1 +1,1 @@
-"""Package placeholder; see DESIGN section 2."""
+"""Decision making: expert, refinement, MPC projection, the Hydra-NeXt planner, named policies."""

@@ -1,0 +1,414 @@
+"""A privileged rule-based expert in the spirit of PDM-Closed.
+
+Each step it builds proposals = lateral targets (the route lane, the adjacent lanes, small
+offsets, the current offset) x longitudinal profiles (IDM towards fractions of the speed limit,
+and an emergency stop), rolls each one out for 4 s with a batched tracking law on the bicycle
+against forecast traffic, scores them
+
+    score = NC x DA x (5 EP + 5 TTC + 2 C + 2 L) / 14
+
+(no at-fault collision, drivable area, ego progress, time to collision, comfort, and staying in
+the route lane), and tracks the best one with a tracker from :mod:`controllers`. It is the
+teacher of the learned decoders and the upper bound of the comparison.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from controllers.base import ReferenceTrajectory
+from controllers.registry import make_tracker
+from dynamics import KinematicBicycle, VehicleParams
+from planner.forecast import AgentForecast, forecast_agents
+from planner.policy import EpisodeContext, Policy, PolicyOutput
+from sim.observation import LanePolylines, Observation
+
+
+@dataclass(frozen=True)
+class ExpertConfig:
+    """Parameters of the expert (PDM-Closed's where it has them).
+
+    Parameters
+    ----------
+    horizon_s, dt : float
+        Proposal horizon and step [s].
+    speed_fractions : tuple of float
+        IDM target speeds as fractions of the speed limit.
+    small_offsets : tuple of float
+        Lateral offsets [m] from the route lane centre also proposed.
+    lane_change_time : float
+        A lateral move takes ``max(20 m, lane_change_time * v)`` of road [s].
+    idm_min_gap, idm_headway, idm_accel, idm_decel : float
+        IDM's minimum gap [m], time headway [s], maximum acceleration and comfortable
+        deceleration [m/s^2].
+    stop_decel : float
+        Deceleration of the emergency-stop profile [m/s^2].
+    preview_s : float
+        IDM aims at the lowest speed limit within this much time ahead [s].
+    collision_margin : float
+        Added to every footprint circle radius [m].
+    weights : tuple of float
+        Weights of (progress, time to collision, comfort, route lane).
+    tracker : str
+        Registered tracker that follows the chosen proposal.
+    """
+
+    horizon_s: float = 4.0
+    dt: float = 0.1
+    speed_fractions: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8, 1.0)
+    small_offsets: tuple[float, ...] = (-1.0, 1.0)
+    lane_change_time: float = 2.5
+    idm_min_gap: float = 2.0
+    idm_headway: float = 1.5
+    idm_accel: float = 1.5
+    idm_decel: float = 3.0
+    stop_decel: float = 4.0
+    preview_s: float = 3.0
+    collision_margin: float = 0.25
+    ttc_times: tuple[float, ...] = (0.5, 1.0)
+    weights: tuple[float, float, float, float] = (5.0, 5.0, 2.0, 2.0)
+    hysteresis: float = 0.03
+    tracker: str = "lqr"
+
+
+@dataclass
+class Proposals:
+    """Everything about one planning step's proposals (for plots and tests)."""
+
+    lateral_targets: np.ndarray  # (P,)
+    profiles: list[str]  # (P,)
+    reference: np.ndarray  # (P, T+1, 4) reference states
+    rollout: np.ndarray  # (P, T+1, 4) tracked states
+    scores: np.ndarray  # (P,)
+    terms: dict[str, np.ndarray] = field(default_factory=dict)
+    best: int = 0
+
+
+def _smoothstep(u: np.ndarray) -> np.ndarray:
+    u = np.clip(u, 0.0, 1.0)
+    return u * u * u * (10.0 + u * (-15.0 + 6.0 * u))
+
+
+def _smoothstep_slope(u: np.ndarray) -> np.ndarray:
+    inside = (u > 0.0) & (u < 1.0)
+    return np.where(inside, 30.0 * u * u * (1.0 - u) ** 2, 0.0)
+
+
+def _circles(positions: np.ndarray, headings: np.ndarray, length: np.ndarray) -> np.ndarray:
+    """Centres of three circles covering a box, shape (..., 3, 2)."""
+    offs = np.array([-1.0, 0.0, 1.0]) * (np.asarray(length)[..., None] / 3.0)
+    direction = np.stack([np.cos(headings), np.sin(headings)], axis=-1)
+    return positions[..., None, :] + offs[..., None] * direction[..., None, :]
+
+
+class ExpertPolicy(Policy):
+    """The privileged PDM-Closed-style expert.
+
+    Parameters
+    ----------
+    config : ExpertConfig, optional
+        Parameters.
+    params : VehicleParams, optional
+        Ego vehicle (highway-env's by default).
+    """
+
+    name = "expert"
+
+    def __init__(self, config: ExpertConfig | None = None, params: VehicleParams | None = None):
+        self.config = config if config is not None else ExpertConfig()
+        self.params = params if params is not None else VehicleParams.highway_env()
+        self.model = KinematicBicycle(self.params)
+        self.tracker = make_tracker(self.config.tracker, params=self.params, dt=self.config.dt)
+        self.last: Proposals | None = None
+        self._s: float | None = None
+        self._last_target: float | None = None
+        self._lanes: LanePolylines | None = None
+        self._network_id: int | None = None
+
+    def reset(self, context: EpisodeContext) -> None:
+        """Forget the previous plan."""
+        self.tracker.reset()
+        self.last = None
+        self._s = None
+        self._last_target = None
+
+    # ------------------------------------------------------------------ geometry
+    def _lane_cache(self, network) -> LanePolylines:
+        if self._lanes is None or self._network_id != id(network):
+            self._lanes = LanePolylines(network, 2.0)
+            widths = []
+            for idx in self._lanes.lane_indices:
+                lane = network.get_lane(idx)
+                n = self._lanes.ends[len(widths)] - self._lanes.starts[len(widths)]
+                widths.append(np.full(n, float(lane.width_at(0.0))))
+            self._lane_width = np.concatenate(widths)
+            self._network_id = id(network)
+        return self._lanes
+
+    def _drivable(self, points: np.ndarray, route, s_points: np.ndarray) -> np.ndarray:
+        """Whether each point (..., 2) lies on a lane or on the route's own corridor."""
+        lanes = self._lanes
+        flat = points.reshape(-1, 2)
+        centre = flat.mean(axis=0)
+        span = np.sqrt(((flat - centre) ** 2).sum(-1).max()) + 10.0
+        near = np.flatnonzero(((lanes.points - centre) ** 2).sum(-1) <= span**2)
+        if near.size:
+            d2 = ((flat[:, None, :] - lanes.points[near][None, :, :]) ** 2).sum(-1)
+            nearest = d2.argmin(axis=1)
+            dist = np.sqrt(d2[np.arange(flat.shape[0]), nearest])
+            on_lane = dist <= 0.5 * self._lane_width[near][nearest] + 0.9
+        else:
+            on_lane = np.zeros(flat.shape[0], dtype=bool)
+        # the route's own centreline counts, e.g. where it bridges a gap between lanes
+        rp = route.position_at(s_points.reshape(-1))
+        on_route = np.hypot(*(flat - rp).T) <= 0.5 * route.width_at(s_points.reshape(-1)) + 0.5
+        return (on_lane | on_route).reshape(points.shape[:-1])
+
+    # ------------------------------------------------------------------ planning
+    def plan(self, state: np.ndarray, context: EpisodeContext) -> Proposals:
+        """Build, roll out and score the proposals of this step."""
+        cfg = self.config
+        env = context.env
+        route = context.route
+        road = env.road
+        ego = env.ego
+        self._lane_cache(road.network)
+        steps = round(cfg.horizon_s / cfg.dt)
+        s0, d0 = route.project(state[:2], s_hint=self._s)
+        s0, d0 = float(s0), float(d0)
+        self._s = s0
+        v0 = max(float(state[3]), 0.0)
+        width = float(route.width_at(s0))
+
+        forecast = forecast_agents(road, ego, cfg.horizon_s, cfg.dt)
+
+        # lateral targets, relative to the route lane centre (positive to the right)
+        targets = {0.0, width, -width, *cfg.small_offsets}
+        if abs(d0) > 0.5:
+            targets.add(round(d0, 1))
+        targets = np.array(sorted(targets))
+        profiles = [f"idm{f:.1f}" for f in cfg.speed_fractions] + ["stop"]
+        lat = np.repeat(targets, len(profiles))
+        prof = profiles * len(targets)
+        n = lat.size
+        transition = max(20.0, cfg.lane_change_time * v0)
+
+        def offset_at(s):  # (P, ...) lateral offset of each proposal's path at route s
+            u = (s - s0) / transition
+            return d0 + (lat.reshape((-1,) + (1,) * (np.ndim(s) - 1)) - d0) * _smoothstep(u)
+
+        # agent coordinates along the route
+        if forecast.count:
+            a_s, a_d = route.project(
+                forecast.positions,
+                s_hint=np.full(forecast.positions.shape[:2], s0),
+                window=(-60.0, 250.0),
+            )
+            a_heading_rel = forecast.headings - route.heading_at(a_s)
+            a_speed_along = forecast.speeds[:, None] * np.cos(a_heading_rel)
+        # longitudinal simulation (IDM / stop) along each path, in route s
+        s = np.full(n, s0)
+        v = np.full(n, v0)
+        fractions = np.array(
+            [
+                cfg.speed_fractions[i] if i < len(cfg.speed_fractions) else 0.0
+                for i in range(len(profiles))
+            ]
+            * len(targets)
+        )
+        is_stop = np.array([p == "stop" for p in prof])
+        s_hist = np.empty((n, steps + 1))
+        v_hist = np.empty((n, steps + 1))
+        s_hist[:, 0], v_hist[:, 0] = s, v
+        half_len = 0.5 * self.params.length
+        for k in range(steps):
+            preview = (
+                s[:, None]
+                + np.linspace(0.0, cfg.preview_s, 4)[None, :] * np.maximum(v, 5.0)[:, None]
+            )
+            limit = route.speed_limit_at(preview).min(axis=1)
+            v_target = np.maximum(fractions * limit, 0.5)
+            gap = np.full(n, np.inf)
+            v_lead = np.zeros(n)
+            if forecast.count:
+                sa = a_s[:, k]  # (A,)
+                da = a_d[:, k]
+                path_d = offset_at(np.broadcast_to(sa, (n, sa.size)))  # (P, A)
+                corridor = 0.5 * (self.params.width + forecast.widths)[None, :] + 0.3
+                in_lane = np.abs(da[None, :] - path_d) < corridor
+                ahead = sa[None, :] - s[:, None]
+                g = ahead - half_len - 0.5 * forecast.lengths[None, :]
+                valid = in_lane & (ahead > 0.0)
+                g = np.where(valid, g, np.inf)
+                lead = g.argmin(axis=1)
+                gap = g[np.arange(n), lead]
+                v_lead = np.where(np.isfinite(gap), a_speed_along[lead, k], 0.0)
+            gap_c = np.maximum(gap, 0.1)
+            s_star = (
+                cfg.idm_min_gap
+                + v * cfg.idm_headway
+                + v * (v - v_lead) / (2.0 * math.sqrt(cfg.idm_accel * cfg.idm_decel))
+            )
+            s_star = np.maximum(s_star, cfg.idm_min_gap)
+            free = 1.0 - (v / v_target) ** 4
+            inter = np.where(np.isfinite(gap), (s_star / gap_c) ** 2, 0.0)
+            acc = cfg.idm_accel * (free - inter)
+            acc = np.clip(acc, -cfg.stop_decel, cfg.idm_accel)
+            acc = np.where(is_stop, -cfg.stop_decel, acc)
+            v_new = np.maximum(v + acc * cfg.dt, 0.0)
+            s = s + 0.5 * (v + v_new) * cfg.dt
+            v = v_new
+            s_hist[:, k + 1], v_hist[:, k + 1] = s, v
+
+        d_hist = offset_at(s_hist)
+        dd_ds = (lat[:, None] - d0) * _smoothstep_slope((s_hist - s0) / transition) / transition
+        centre = route.position_at(s_hist)
+        heading = route.heading_at(s_hist)
+        normal = np.stack([-np.sin(heading), np.cos(heading)], axis=-1)
+        ref_xy = centre + d_hist[..., None] * normal
+        ref_yaw = heading + np.arctan(dd_ds)
+        reference = np.concatenate([ref_xy, ref_yaw[..., None], v_hist[..., None]], axis=-1)
+
+        rollout = self._track_batch(state, reference)
+        terms = self._score(rollout, reference, s_hist, forecast, route, s0, lat, v_hist)
+        w = cfg.weights
+        weighted = (
+            w[0] * terms["progress"]
+            + w[1] * terms["ttc"]
+            + w[2] * terms["comfort"]
+            + w[3] * terms["route_lane"]
+        ) / sum(w)
+        scores = terms["no_collision"] * terms["drivable"] * weighted
+        if self._last_target is not None:
+            scores = scores + cfg.hysteresis * (np.abs(lat - self._last_target) < 0.05) * (
+                scores > 0
+            )
+        if scores.max() <= 0.0:
+            # nothing safe: brake on the current path (PDM's emergency brake)
+            keep = np.flatnonzero(is_stop)
+            best = int(keep[np.argmin(np.abs(lat[keep] - d0))])
+        else:
+            best = int(np.argmax(scores))
+        self._last_target = float(lat[best])
+        return Proposals(lat, prof, reference, rollout, scores, terms, best)
+
+    def _track_batch(self, state: np.ndarray, reference: np.ndarray) -> np.ndarray:
+        """Roll all proposals out on the bicycle with a batched lateral/longitudinal law."""
+        cfg = self.config
+        p = self.params
+        n, horizon = reference.shape[0], reference.shape[1] - 1
+        x = np.broadcast_to(state, (n, 4)).copy()
+        out = np.empty_like(reference)
+        out[:, 0] = x
+        omega, zeta = 1.2, 0.9
+        for k in range(horizon):
+            ref = reference[:, min(k + 1, horizon)]
+            dx, dy = x[:, 0] - ref[:, 0], x[:, 1] - ref[:, 1]
+            e_lat = -np.sin(ref[:, 2]) * dx + np.cos(ref[:, 2]) * dy
+            e_lon = np.cos(ref[:, 2]) * dx + np.sin(ref[:, 2]) * dy
+            e_yaw = (x[:, 2] - ref[:, 2] + np.pi) % (2 * np.pi) - np.pi
+            v = np.maximum(x[:, 3], 2.0)
+            wheel = -(p.wheelbase / v**2) * (omega**2 * e_lat + 2 * zeta * omega * v * e_yaw)
+            wheel = np.clip(wheel, -p.max_wheel_angle, p.max_wheel_angle)
+            v_ref_next = reference[:, k + 1, 3]
+            accel = (v_ref_next - x[:, 3]) / cfg.dt - 0.5 * e_lon
+            accel = np.clip(accel, -cfg.stop_decel, 2.5)
+            x = self.model.step(x, accel, wheel, cfg.dt)
+            out[:, k + 1] = x
+        return out
+
+    def _score(self, rollout, reference, s_hist, forecast: AgentForecast, route, s0, lat, v_hist):
+        cfg = self.config
+        p = self.params
+        n, t1 = rollout.shape[0], rollout.shape[1]
+        terms: dict[str, np.ndarray] = {}
+        radius_ego = math.hypot(p.length / 6.0, p.width / 2.0)
+        ego_c = _circles(rollout[..., :2], rollout[..., 2], np.full((n, t1), p.length))  # (P,T,3,2)
+        collide_t = np.full(n, np.inf)
+        ttc_bad = np.zeros(n, dtype=bool)
+        if forecast.count:
+            ag_c = _circles(
+                forecast.positions,
+                forecast.headings,
+                np.broadcast_to(forecast.lengths[:, None], forecast.headings.shape),
+            )  # (A,T,3,2)
+            r_ag = np.hypot(forecast.lengths / 6.0, forecast.widths / 2.0)  # (A,)
+            limit = radius_ego + r_ag + cfg.collision_margin  # (A,)
+            diff = ego_c[:, None, :, :, None, :] - ag_c[None, :, :, None, :, :]  # P,A,T,3,3,2
+            dist = np.sqrt((diff**2).sum(-1)).min(axis=(-1, -2))  # P,A,T
+            hit = dist < limit[None, :, None]
+            # at-fault filter: agents behind the ego (rear-end by them) and a stopped ego
+            rel = forecast.positions[None, :, :, :] - rollout[:, None, :, :2]
+            yaw = rollout[:, None, :, 2]
+            lon = np.cos(yaw) * rel[..., 0] + np.sin(yaw) * rel[..., 1]
+            latr = -np.sin(yaw) * rel[..., 0] + np.cos(yaw) * rel[..., 1]
+            behind = (lon < -0.5 * p.length) & (np.abs(latr) < p.width)
+            stopped = rollout[:, None, :, 3] < 0.3
+            at_fault = hit & ~behind & ~stopped
+            at_fault[:, :, 0] = False
+            any_t = at_fault.any(axis=1)  # P,T
+            first = np.where(any_t.any(axis=1), any_t.argmax(axis=1), -1)
+            collide_t = np.where(first >= 0, first * cfg.dt, np.inf)
+            # time to collision: constant-velocity projections of the ego against the forecast
+            for tau in cfg.ttc_times:
+                shift = round(tau / cfg.dt)
+                if shift >= t1:
+                    continue
+                vel = rollout[:, :-shift, 3:4] * np.stack(
+                    [np.cos(rollout[:, :-shift, 2]), np.sin(rollout[:, :-shift, 2])], -1
+                )
+                proj = rollout[:, :-shift, :2] + tau * vel
+                pc = _circles(proj, rollout[:, :-shift, 2], np.full(proj.shape[:2], p.length))
+                dd = pc[:, None, :, :, None, :] - ag_c[None, :, shift:, None, :, :]
+                dmin = np.sqrt((dd**2).sum(-1)).min(axis=(-1, -2))
+                hit_ttc = (
+                    (dmin < (radius_ego + r_ag)[None, :, None])
+                    & ~behind[:, :, :-shift]
+                    & ~stopped[:, :, :-shift]
+                )
+                ttc_bad |= hit_ttc.any(axis=(1, 2))
+        terms["collision_time"] = collide_t
+        terms["no_collision"] = (~np.isfinite(collide_t)).astype(float)
+        terms["ttc"] = (~ttc_bad).astype(float)
+        on = self._drivable(rollout[:, ::5, :2], route, s_hist[:, ::5])
+        terms["drivable"] = on.all(axis=1).astype(float)
+        prog_s, _ = route.project(rollout[:, -1, :2], s_hint=s_hist[:, -1])
+        progress = np.maximum(prog_s - s0, 0.0)
+        safe = (terms["no_collision"] * terms["drivable"]) > 0
+        best = progress[safe].max() if safe.any() else progress.max()
+        terms["progress"] = np.clip(progress / max(best, 1.0), 0.0, 1.0)
+        accel = np.diff(rollout[..., 3], axis=1) / cfg.dt
+        yaw_rate = np.diff(np.unwrap(rollout[..., 2], axis=1), axis=1) / cfg.dt
+        lat_acc = rollout[:, 1:, 3] * yaw_rate
+        jerk = np.diff(accel, axis=1) / cfg.dt
+        comfort = (
+            (accel.min(axis=1) >= -4.05 - 1e-6)
+            & (accel.max(axis=1) <= 2.4 + 1e-6)
+            & (np.abs(lat_acc).max(axis=1) <= 4.89)
+            & (np.abs(yaw_rate).max(axis=1) <= 0.95)
+            & (np.abs(jerk[:, 1:]).max(axis=1) <= 8.37 * 2)
+        )
+        terms["comfort"] = comfort.astype(float)
+        terms["route_lane"] = (np.abs(lat) < 0.05).astype(float)
+        return terms
+
+    # ------------------------------------------------------------------ policy
+    def act(self, observation: Observation, context: EpisodeContext) -> PolicyOutput:
+        """Plan, then track the best proposal."""
+        state = observation.ego_state
+        proposals = self.plan(state, context)
+        self.last = proposals
+        ref = proposals.reference[proposals.best]
+        times = self.config.dt * np.arange(ref.shape[0])
+        out = self.tracker.track(state, ReferenceTrajectory.from_states(times, ref))
+        info = {
+            "profile": proposals.profiles[proposals.best],
+            "lateral_target": float(proposals.lateral_targets[proposals.best]),
+            "score": float(proposals.scores[proposals.best]),
+        }
+        if out.status.fallback:
+            info["fallback"] = out.status.fallback
+        return PolicyOutput(self.tracker.control_tuple(out, state[3]), info=info)

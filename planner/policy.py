@@ -1,0 +1,83 @@
+"""The interface every driving policy keeps: observation in, control out."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Any
+
+from dynamics import Control
+from sim.observation import Observation
+
+
+@dataclass
+class EpisodeContext:
+    """What a policy may know about the episode it drives.
+
+    Attributes
+    ----------
+    scenario_id : str
+        The scenario being driven.
+    route : sim.route.Route
+        The ego's route (centreline, speed limits, goal).
+    dt : float
+        Policy period [s].
+    seed : int
+        The episode's reset seed (policies that sample derive their generator from it).
+    env : Any
+        The unwrapped highway-env environment: privileged state for the expert and the
+        IDM reference. Learned policies must not read it.
+    """
+
+    scenario_id: str
+    route: Any
+    dt: float
+    seed: int
+    env: Any = None
+
+
+@dataclass
+class PolicyOutput:
+    """A policy's decision for one step.
+
+    Either ``control`` (the paper's tuple, mapped to physical inputs by the actuation map) or
+    both ``accel`` and ``wheel_angle`` (applied as they are; only outside references such as
+    highway-env's own IDM driver use this) must be set.
+
+    Attributes
+    ----------
+    control : Control or None
+    accel, wheel_angle : float or None
+        Physical command [m/s^2], [rad].
+    info : dict
+        Debug information (chosen proposal, solver status, fallbacks) for traces and plots.
+        A ``"fallback"`` key marks a step that used a fallback; it is recorded as an event.
+    """
+
+    control: Control | None = None
+    accel: float | None = None
+    wheel_angle: float | None = None
+    info: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        physical = self.accel is not None and self.wheel_angle is not None
+        if (self.control is not None) == physical:
+            raise ValueError("set exactly one of control or (accel and wheel_angle)")
+
+
+class Policy(ABC):
+    """A closed-loop driving policy.
+
+    Subclasses set :attr:`name` and implement :meth:`act`; :meth:`reset` is called before each
+    episode.
+    """
+
+    name: str = "policy"
+
+    def reset(self, context: EpisodeContext) -> None:
+        """Prepare for a new episode (clear trackers, seed generators)."""
+        return None
+
+    @abstractmethod
+    def act(self, observation: Observation, context: EpisodeContext) -> PolicyOutput:
+        """Return the decision for the current step."""

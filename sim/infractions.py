@@ -1,0 +1,120 @@
+"""Detect infractions while an episode runs, from the privileged road state."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from sim.metrics import Infraction
+
+
+class InfractionMonitor:
+    """Watch one episode and record each infraction once.
+
+    Parameters
+    ----------
+    spec : sim.scenarios.ScenarioSpec
+        Supplies the speed-limit zones and whether the route crosses priority traffic.
+    dt : float
+        Policy period [s].
+    offroad_time_s : float
+        Time off the drivable area before it counts [s].
+    speeding_tolerance : float
+        Speeds up to ``limit * (1 + tolerance)`` are not speeding.
+    speeding_time_s : float
+        Time above the tolerance inside one zone before it counts [s].
+    yield_decel : float
+        A priority vehicle braking harder than this [m/s^2] with the ego ahead of it in the
+        conflict zone means the ego failed to give way.
+    """
+
+    def __init__(
+        self,
+        spec,
+        dt: float,
+        offroad_time_s: float = 0.5,
+        speeding_tolerance: float = 0.1,
+        speeding_time_s: float = 1.0,
+        yield_decel: float = 3.0,
+    ) -> None:
+        self.spec = spec
+        self.dt = dt
+        self.offroad_time_s = offroad_time_s
+        self.speeding_tolerance = speeding_tolerance
+        self.speeding_time_s = speeding_time_s
+        self.yield_decel = yield_decel
+        self.infractions: list[Infraction] = []
+        self._offroad_time = 0.0
+        self._offroad_recorded = False
+        self._crash_recorded = False
+        self._zone_time = [0.0] * len(spec.speed_limit_zones)
+        self._zone_recorded = [False] * len(spec.speed_limit_zones)
+        self._yield_recorded = False
+        self._prev_speeds: dict[int, float] = {}
+
+    def _add(self, kind: str, time: float, detail: str) -> None:
+        self.infractions.append(Infraction(kind, round(time, 3), detail))
+
+    def update(self, env, route_s: float, time: float) -> None:
+        """Check the state after a policy step."""
+        road = env.road
+        ego = env.ego
+        if ego.crashed and not self._crash_recorded:
+            self._crash_recorded = True
+            static = [o for o in road.objects if getattr(o, "hit", False)]
+            others = [v for v in road.vehicles if v is not ego and v.crashed]
+            if static and not others:
+                self._add("collision_static", time, type(static[0]).__name__)
+            else:
+                self._add("collision_vehicle", time, type(others[0]).__name__ if others else "")
+        if not ego.on_road:
+            self._offroad_time += self.dt
+            if self._offroad_time >= self.offroad_time_s - 1e-9 and not self._offroad_recorded:
+                self._offroad_recorded = True
+                self._add("offroad", time, f"off the drivable area at s = {route_s:.1f} m")
+        else:
+            self._offroad_time = 0.0
+        for k, zone in enumerate(self.spec.speed_limit_zones):
+            if zone.s_start <= route_s <= zone.s_end:
+                if ego.speed > zone.speed_limit * (1.0 + self.speeding_tolerance):
+                    self._zone_time[k] += self.dt
+                if self._zone_time[k] >= self.speeding_time_s - 1e-9 and not self._zone_recorded[k]:
+                    self._zone_recorded[k] = True
+                    self._add(
+                        "speeding",
+                        time,
+                        f"{ego.speed:.1f} m/s in a {zone.speed_limit:.1f} m/s zone",
+                    )
+        if self.spec.priority_traffic and not self._yield_recorded:
+            self._check_yield(env, ego, route_s, time)
+        self._prev_speeds = {id(v): float(v.speed) for v in road.vehicles}
+
+    def _check_yield(self, env, ego, route_s: float, time: float) -> None:
+        zone = getattr(env, "conflict_zone_s", None)
+        if zone is None or not zone[0] <= route_s <= zone[1]:
+            return
+        for v in env.road.vehicles:
+            if v is ego or id(v) not in self._prev_speeds:
+                continue
+            decel = (self._prev_speeds[id(v)] - float(v.speed)) / self.dt
+            if decel <= self.yield_decel:
+                continue
+            offset = ego.position - v.position
+            c, s = math.cos(v.heading), math.sin(v.heading)
+            ahead = c * offset[0] + s * offset[1]
+            side = -s * offset[0] + c * offset[1]
+            if 0.0 < ahead < 25.0 and abs(side) < 3.5:
+                self._yield_recorded = True
+                self._add("failure_to_yield", time, f"priority vehicle braked {decel:.1f} m/s^2")
+                return
+
+
+def traffic_speed(road, ego, radius: float = 50.0) -> float:
+    """Return the mean speed of the vehicles within ``radius`` of the ego (NaN if none)."""
+    speeds = [
+        v.speed
+        for v in road.vehicles
+        if v is not ego and np.hypot(*(v.position - ego.position)) <= radius
+    ]
+    return float(np.mean(speeds)) if speeds else math.nan

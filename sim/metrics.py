@@ -1,0 +1,210 @@
+"""Bench2Drive-style driving metrics of closed-loop episodes and their aggregates.
+
+Driving score per episode = route completion (percent) x the product of the infraction
+penalties; success = route completed with no infraction. Efficiency is the ego's speed over the
+mean speed of the traffic around it, averaged over 1 s checkpoints (x100); comfort is the
+fraction of 20-frame windows inside nuPlan's bounds.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from sim.comfort import comfort_signals, comfort_violations, windowed_comfort
+
+PENALTIES: dict[str, float] = {
+    "collision_vehicle": 0.60,
+    "collision_static": 0.65,
+    "collision_pedestrian": 0.50,
+    # Our choices where Bench2Drive has no direct counterpart: leaving the drivable area is
+    # treated like hitting a static object, speeding in a limit zone like running a stop sign.
+    "offroad": 0.65,
+    "speeding": 0.80,
+    "failure_to_yield": 0.70,
+    "timeout": 0.70,
+}
+
+ABILITY_GROUPS = ("merging", "overtaking", "emergency_brake", "give_way", "traffic_signs")
+
+
+@dataclass(frozen=True)
+class Infraction:
+    """One infraction: its kind (a key of :data:`PENALTIES`), time [s] and a detail text."""
+
+    kind: str
+    time: float
+    detail: str = ""
+
+    def __post_init__(self) -> None:
+        if self.kind not in PENALTIES:
+            raise ValueError(f"unknown infraction {self.kind!r}; known: {sorted(PENALTIES)}")
+
+    @property
+    def penalty(self) -> float:
+        """Return the multiplicative penalty of this infraction."""
+        return PENALTIES[self.kind]
+
+
+@dataclass
+class EpisodeTrace:
+    """Everything recorded about one closed-loop episode, for scoring and plotting.
+
+    Attributes
+    ----------
+    scenario_id, group, policy : str
+        What was driven, by whom.
+    seed : int
+        Reset seed.
+    dt : float
+        Policy period [s].
+    states : ndarray, shape (T+1, 4)
+        Ego states ``[x, y, yaw, v]`` (world frame).
+    controls : ndarray, shape (T, 3)
+        Applied control tuples.
+    route_s : ndarray, shape (T+1,)
+        Ego progress along the route [m].
+    goal_s : float
+        Route length to the goal [m].
+    traffic_speed : ndarray, shape (T+1,)
+        Mean speed of the vehicles near the ego (NaN where none).
+    planning_ms : ndarray, shape (T,)
+        Wall time of each policy call [ms].
+    infractions : list of Infraction
+    termination : str
+        "arrived", "crashed", "timeout" or "offroad".
+    events : list of dict
+        Fallbacks and other notes the policy reported.
+    """
+
+    scenario_id: str
+    group: str
+    policy: str
+    seed: int
+    dt: float
+    states: np.ndarray
+    controls: np.ndarray
+    route_s: np.ndarray
+    goal_s: float
+    traffic_speed: np.ndarray
+    planning_ms: np.ndarray
+    infractions: list[Infraction] = field(default_factory=list)
+    termination: str = "timeout"
+    events: list[dict] = field(default_factory=list)
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """Return the numeric parts, for ``np.savez``."""
+        return {
+            "states": self.states,
+            "controls": self.controls,
+            "route_s": self.route_s,
+            "traffic_speed": self.traffic_speed,
+            "planning_ms": self.planning_ms,
+        }
+
+
+@dataclass(frozen=True)
+class EpisodeMetrics:
+    """Scores of one episode."""
+
+    scenario_id: str
+    group: str
+    policy: str
+    seed: int
+    route_completion: float
+    penalty: float
+    driving_score: float
+    success: bool
+    efficiency: float
+    comfort: float
+    termination: str
+    infractions: list[dict]
+    steps: int
+
+    def to_dict(self) -> dict:
+        """Return a JSON-ready dictionary."""
+        return asdict(self)
+
+
+def efficiency(trace: EpisodeTrace, checkpoint_s: float = 1.0) -> float:
+    """Return mean ego speed / traffic speed x 100 over checkpoints with traffic (NaN if none)."""
+    every = max(1, round(checkpoint_s / trace.dt))
+    ego = trace.states[::every, 3]
+    traffic = trace.traffic_speed[::every]
+    valid = np.isfinite(traffic) & (traffic > 0.5)
+    if not valid.any():
+        return math.nan
+    return float(100.0 * np.mean(np.maximum(ego[valid], 0.0) / traffic[valid]))
+
+
+def score_episode(trace: EpisodeTrace) -> EpisodeMetrics:
+    """Score one episode."""
+    if trace.goal_s <= 0:
+        raise ValueError(f"goal_s must be positive, got {trace.goal_s}")
+    progress = float(np.max(trace.route_s)) if trace.route_s.size else 0.0
+    completion = 100.0 * min(max(progress / trace.goal_s, 0.0), 1.0)
+    if trace.termination == "arrived":
+        completion = 100.0
+    infractions = list(trace.infractions)
+    penalty = float(np.prod([i.penalty for i in infractions])) if infractions else 1.0
+    if len(trace.states) >= 3:
+        comfort = windowed_comfort(comfort_violations(comfort_signals(trace.states, trace.dt)))
+    else:
+        comfort = 1.0
+    return EpisodeMetrics(
+        scenario_id=trace.scenario_id,
+        group=trace.group,
+        policy=trace.policy,
+        seed=trace.seed,
+        route_completion=completion,
+        penalty=penalty,
+        driving_score=completion * penalty,
+        success=bool(trace.termination == "arrived" and not infractions),
+        efficiency=efficiency(trace),
+        comfort=100.0 * comfort,
+        termination=trace.termination,
+        infractions=[asdict(i) | {"penalty": i.penalty} for i in infractions],
+        steps=len(trace.controls),
+    )
+
+
+def aggregate(episodes: list[EpisodeMetrics], planning_ms: np.ndarray | None = None) -> dict:
+    """Aggregate episode scores of one policy.
+
+    Returns
+    -------
+    dict
+        ``driving_score``, ``success_rate`` (percent), ``efficiency``, ``comfort``,
+        ``abilities`` (group -> success rate in percent, plus ``mean`` over the groups present),
+        ``latency_ms`` (``median``, ``p95``) and ``episodes`` (count).
+    """
+    if not episodes:
+        raise ValueError("no episodes to aggregate")
+    ds = np.array([e.driving_score for e in episodes])
+    success = np.array([e.success for e in episodes], dtype=float)
+    eff = np.array([e.efficiency for e in episodes])
+    comfort = np.array([e.comfort for e in episodes])
+    abilities: dict[str, float] = {}
+    for group in ABILITY_GROUPS:
+        members = [e.success for e in episodes if e.group == group]
+        if members:
+            abilities[group] = 100.0 * float(np.mean(members))
+    if abilities:
+        abilities["mean"] = float(np.mean(list(abilities.values())))
+    latency = {"median": math.nan, "p95": math.nan}
+    if planning_ms is not None and np.asarray(planning_ms).size:
+        latency = {
+            "median": float(np.median(planning_ms)),
+            "p95": float(np.percentile(planning_ms, 95)),
+        }
+    return {
+        "driving_score": float(ds.mean()),
+        "success_rate": 100.0 * float(success.mean()),
+        "efficiency": float(np.nanmean(eff)) if np.isfinite(eff).any() else math.nan,
+        "comfort": float(comfort.mean()),
+        "abilities": abilities,
+        "latency_ms": latency,
+        "episodes": len(episodes),
+    }

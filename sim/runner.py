@@ -1,0 +1,137 @@
+"""Run one closed-loop episode: observe, ask the policy, actuate, step, score."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dynamics import ActuationMap, Control, VehicleParams
+from sim.infractions import InfractionMonitor, traffic_speed
+from sim.metrics import EpisodeMetrics, EpisodeTrace, score_episode
+from sim.observation import ObservationBuilder
+
+POLICY_FREQUENCY = 10
+DT = 1.0 / POLICY_FREQUENCY
+
+
+@dataclass
+class EpisodeResult:
+    """A scored episode with its trace and optional video frames."""
+
+    trace: EpisodeTrace
+    metrics: EpisodeMetrics
+    frames: list[np.ndarray] = field(default_factory=list)
+
+
+def run_episode(
+    policy,
+    scenario_id: str,
+    seed: int,
+    *,
+    simulation_frequency: int = 10,
+    render: bool = False,
+    actuation: ActuationMap | None = None,
+) -> EpisodeResult:
+    """Drive one episode of ``scenario_id`` from ``seed`` with ``policy``.
+
+    Parameters
+    ----------
+    policy : planner.policy.Policy
+        The driver.
+    scenario_id : str
+        A registered scenario id.
+    seed : int
+        Reset seed.
+    simulation_frequency : int
+        highway-env's simulation frequency [Hz], a whole multiple of the 10 Hz policy.
+    render : bool
+        Keep an rgb frame per step.
+    actuation : ActuationMap, optional
+        The map from control tuples to physical inputs (the default one otherwise).
+
+    Returns
+    -------
+    EpisodeResult
+    """
+    from planner.policy import EpisodeContext  # planner reads sim types; import lazily
+    from sim.scenarios import make_env
+
+    env = make_env(
+        scenario_id,
+        render_mode="rgb_array" if render else None,
+        simulation_frequency=simulation_frequency,
+    )
+    amap = actuation if actuation is not None else ActuationMap(VehicleParams.highway_env())
+    try:
+        env.reset(seed=int(seed))
+        core = env.unwrapped
+        spec = core.scenario_spec
+        route = core.route
+        context = EpisodeContext(scenario_id, route, DT, int(seed), env=core)
+        builder = ObservationBuilder()
+        monitor = InfractionMonitor(spec, DT)
+        policy.reset(context)
+
+        ego = core.ego
+        s_now = float(route.project(ego.position)[0])
+        states = [np.array([*ego.position, ego.heading, ego.speed], dtype=float)]
+        route_s = [s_now]
+        traffic = [traffic_speed(core.road, ego)]
+        controls, planning_ms, events, frames = [], [], [], []
+        termination = "timeout"
+        step = 0
+        while True:
+            observation = builder.build(core.road, ego, route, time=step * DT, dt=DT)
+            start = time.perf_counter()
+            out = policy.act(observation, context)
+            planning_ms.append(1e3 * (time.perf_counter() - start))
+            speed = float(ego.speed)
+            if out.control is not None:
+                control = out.control
+                accel, wheel = amap.to_physical(control.as_array(), speed)
+            else:
+                accel, wheel = float(out.accel), float(out.wheel_angle)
+                tup = amap.to_control_tuple(accel, wheel, speed)
+                control = Control(int(tup[0]), float(tup[1]), float(tup[2]))
+            if "fallback" in out.info:
+                events.append({"step": step, "fallback": out.info["fallback"]})
+            controls.append(control.as_array())
+            _, _, terminated, truncated, info = env.step(amap.to_env_action(accel, wheel))
+            step += 1
+            ego = core.ego
+            s_now = float(route.project(ego.position, s_hint=s_now)[0])
+            states.append(np.array([*ego.position, ego.heading, ego.speed], dtype=float))
+            route_s.append(s_now)
+            traffic.append(traffic_speed(core.road, ego))
+            monitor.update(core, s_now, step * DT)
+            if render:
+                frames.append(env.render())
+            if terminated or truncated:
+                termination = info.get("termination", "timeout" if truncated else "crashed")
+                break
+        infractions = list(monitor.infractions)
+        if termination == "timeout":
+            from sim.metrics import Infraction
+
+            infractions.append(Infraction("timeout", step * DT, "time limit reached"))
+        trace = EpisodeTrace(
+            scenario_id=scenario_id,
+            group=spec.group,
+            policy=getattr(policy, "name", type(policy).__name__),
+            seed=int(seed),
+            dt=DT,
+            states=np.array(states),
+            controls=np.array(controls).reshape(-1, 3),
+            route_s=np.array(route_s),
+            goal_s=float(route.goal_s),
+            traffic_speed=np.array(traffic),
+            planning_ms=np.array(planning_ms),
+            infractions=infractions,
+            termination=termination,
+            events=events,
+        )
+        return EpisodeResult(trace, score_episode(trace), frames)
+    finally:
+        env.close()
