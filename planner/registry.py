@@ -1,0 +1,56 @@
+"""Named policies, so that ``hydranext eval --policy NAME`` and notebooks build them by name."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from planner.policy import Policy
+
+
+def _idm() -> Policy:
+    from planner.idm import IDMPolicy
+
+    return IDMPolicy()
+
+
+def _lane(tracker: str) -> Callable[[], Policy]:
+    def build() -> Policy:
+        from planner.lane_follow import LaneFollowPolicy
+
+        policy = LaneFollowPolicy(tracker)
+        policy.name = f"lane-{tracker.split('-')[0]}"
+        return policy
+
+    return build
+
+
+def _expert() -> Policy:
+    from planner.expert import ExpertPolicy
+
+    return ExpertPolicy()
+
+
+POLICIES: dict[str, Callable[[], Policy]] = {
+    "idm": _idm,
+    "lane-pid": _lane("pid"),
+    "lane-lqr": _lane("lqr"),
+    "lane-mpc": _lane("mpc-osqp"),
+    "expert": _expert,
+}
+
+POLICY_NAMES: tuple[str, ...] = tuple(POLICIES)
+
+
+def make_policy(name: str) -> Policy:
+    """Build the policy registered under ``name``.
+
+    Raises
+    ------
+    ValueError
+        If ``name`` is unknown; the message lists the known names.
+    """
+    if name not in POLICIES:
+        raise ValueError(f"unknown policy {name!r}; choose from {', '.join(POLICY_NAMES)}")
+    policy = POLICIES[name]()
+    policy.name = name
+    return policy

@@ -1,0 +1,64 @@
+"""The markdown report and plots of an evaluation."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from sim.metrics import ABILITY_GROUPS
+
+
+def _plot_abilities(results: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    policies = list(results["policies"])
+    groups = [
+        g for g in ABILITY_GROUPS if any(g in r["abilities"] for r in results["policies"].values())
+    ]
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4), gridspec_kw={"width_ratios": [1, 2.5]})
+    ds = [results["policies"][p]["driving_score"] for p in policies]
+    axes[0].bar(policies, ds, color="tab:blue")
+    axes[0].set_ylabel("driving score")
+    axes[0].set_ylim(0, 100)
+    axes[0].tick_params(axis="x", rotation=45)
+    width = 0.8 / max(len(policies), 1)
+    x = np.arange(len(groups))
+    for i, p in enumerate(policies):
+        values = [results["policies"][p]["abilities"].get(g, np.nan) for g in groups]
+        axes[1].bar(x + i * width, values, width, label=p)
+    axes[1].set_xticks(x + 0.4 - width / 2, groups)
+    axes[1].set_ylabel("success rate %")
+    axes[1].set_ylim(0, 100)
+    axes[1].legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_report(out_dir: Path, results: dict, episodes: list[dict], table: str) -> None:
+    """Write ``report.md`` and ``plots/abilities.png`` under ``out_dir``."""
+    from sim.evaluate import atomic_write_text
+
+    out_dir = Path(out_dir)
+    _plot_abilities(results, out_dir / "plots" / "abilities.png")
+    lines = ["# Closed-loop evaluation", "", table, "", "![abilities](plots/abilities.png)", ""]
+    failures = [e for e in episodes if not e["success"]]
+    if failures:
+        lines += [
+            "## Episodes that did not succeed",
+            "",
+            "| policy | scenario | seed | termination | DS | infractions |",
+            "|---|---|---|---|---|---|",
+        ]
+        for e in failures:
+            kinds = ", ".join(i["kind"] for i in e["infractions"]) or "-"
+            lines.append(
+                f"| {e['policy']} | {e['scenario_id']} | {e['seed']} | {e['termination']} | "
+                f"{e['driving_score']:.1f} | {kinds} |"
+            )
+    atomic_write_text(out_dir / "report.md", "\n".join(lines) + "\n")
