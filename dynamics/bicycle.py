@@ -173,7 +173,9 @@ class KinematicBicycle:
         k4 = f(state + dt * k3)
         return state + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
-    def step(self, state: Any, accel: Any, wheel_angle: Any, dt: float) -> Any:
+    def step(
+        self, state: Any, accel: Any, wheel_angle: Any, dt: float, validate: bool = True
+    ) -> Any:
         """Advance the state by one step of length ``dt`` with constant inputs.
 
         Parameters
@@ -184,11 +186,16 @@ class KinematicBicycle:
             Acceleration [m/s^2] and front wheel angle [rad], held over the step.
         dt : float
             Step length [s].
+        validate : bool
+            Check the inputs (shapes, finiteness, wheel-angle range). Hot loops that built their
+            inputs themselves may pass False.
 
         Returns
         -------
         Same type as ``state``: the next state, shape (..., 4).
         """
+        if not validate:
+            return self._step(namespace_for(state), state, accel, wheel_angle, dt, self.integrator)
         dt = _check_dt(dt)
         ops, state, accel, wheel_angle = self._prepare(state, accel, wheel_angle)
         return self._step(ops, state, accel, wheel_angle, dt, self.integrator)
@@ -277,6 +284,9 @@ class KinematicBicycle:
         _, state, accel, wheel_angle = self._prepare(
             _as_float_array("state", state), accel, wheel_angle
         )
+        return self._continuous_jacobians(state, accel, wheel_angle)
+
+    def _continuous_jacobians(self, state, accel, wheel_angle):
         p = self.params
         batch = np.broadcast_shapes(state.shape[:-1], accel.shape, wheel_angle.shape)
         state = np.broadcast_to(state, batch + (STATE_DIM,))
@@ -309,7 +319,7 @@ class KinematicBicycle:
         return fx, fu
 
     def jacobians(
-        self, state: np.ndarray, accel: Any, wheel_angle: Any, dt: float
+        self, state: np.ndarray, accel: Any, wheel_angle: Any, dt: float, validate: bool = True
     ) -> tuple[np.ndarray, np.ndarray]:
         """Return analytic Jacobians ``(A, B)`` of the discrete step ``x_next = F(x, u)``.
 
@@ -321,6 +331,8 @@ class KinematicBicycle:
             Linearisation inputs.
         dt : float
             Step length [s].
+        validate : bool
+            Check the inputs; hot loops may pass False with numpy float arrays.
 
         Returns
         -------
@@ -329,13 +341,18 @@ class KinematicBicycle:
         B : ndarray, shape (..., 4, 2)
             ``dF/du`` with ``u = (acceleration, wheel_angle)``.
         """
-        dt = _check_dt(dt)
-        _, state, accel, wheel_angle = self._prepare(
-            _as_float_array("state", state), accel, wheel_angle
-        )
+        if validate:
+            dt = _check_dt(dt)
+            _, state, accel, wheel_angle = self._prepare(
+                _as_float_array("state", state), accel, wheel_angle
+            )
+        else:
+            state, accel, wheel_angle = (
+                np.asarray(a, dtype=float) for a in (state, accel, wheel_angle)
+            )
         eye = np.eye(STATE_DIM)
         if self.integrator == "euler":
-            fx, fu = self.continuous_jacobians(state, accel, wheel_angle)
+            fx, fu = self._continuous_jacobians(state, accel, wheel_angle)
             return eye + dt * fx, dt * fu
         # RK4: chain rule through the four stages, on the joint variable z = (x, u).
         batch = np.broadcast_shapes(state.shape[:-1], accel.shape, wheel_angle.shape)
@@ -345,7 +362,7 @@ class KinematicBicycle:
         dz_u[..., :, STATE_DIM:] = np.eye(INPUT_DIM)
 
         def stage(x_stage, dx_stage):
-            fx, fu = self.continuous_jacobians(x_stage, accel, wheel_angle)
+            fx, fu = self._continuous_jacobians(x_stage, accel, wheel_angle)
             return fx @ dx_stage + fu @ dz_u
 
         f = lambda s: _derivative(NUMPY, s, accel, wheel_angle, self.params)  # noqa: E731

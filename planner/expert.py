@@ -23,6 +23,7 @@ from controllers.base import ReferenceTrajectory
 from controllers.registry import make_tracker
 from dynamics import KinematicBicycle, VehicleParams
 from planner.forecast import AgentForecast, forecast_agents
+from planner.local_path import LocalPath
 from planner.policy import EpisodeContext, Policy, PolicyOutput
 from sim.observation import LanePolylines, Observation
 
@@ -177,7 +178,10 @@ class ExpertPolicy(Policy):
         ego = env.ego
         self._lane_cache(road.network)
         steps = round(cfg.horizon_s / cfg.dt)
-        s0, d0 = route.project(state[:2], s_hint=self._s)
+        if self._s is None:
+            self._s = float(route.project(state[:2])[0])
+        window = LocalPath(route, self._s - 60.0, self._s + 260.0)
+        s0, d0 = window.project(state[:2])
         s0, d0 = float(s0), float(d0)
         self._s = s0
         v0 = max(float(state[3]), 0.0)
@@ -202,11 +206,7 @@ class ExpertPolicy(Policy):
 
         # agent coordinates along the route
         if forecast.count:
-            a_s, a_d = route.project(
-                forecast.positions,
-                s_hint=np.full(forecast.positions.shape[:2], s0),
-                window=(-60.0, 250.0),
-            )
+            a_s, a_d = window.project(forecast.positions)
             a_heading_rel = forecast.headings - route.heading_at(a_s)
             a_speed_along = forecast.speeds[:, None] * np.cos(a_heading_rel)
         # longitudinal simulation (IDM / stop) along each path, in route s
@@ -273,7 +273,7 @@ class ExpertPolicy(Policy):
         reference = np.concatenate([ref_xy, ref_yaw[..., None], v_hist[..., None]], axis=-1)
 
         rollout = self._track_batch(state, reference)
-        terms = self._score(rollout, reference, s_hist, forecast, route, s0, lat, v_hist)
+        terms = self._score(rollout, s_hist, forecast, route, window, s0, lat)
         w = cfg.weights
         weighted = (
             w[0] * terms["progress"]
@@ -320,7 +320,7 @@ class ExpertPolicy(Policy):
             out[:, k + 1] = x
         return out
 
-    def _score(self, rollout, reference, s_hist, forecast: AgentForecast, route, s0, lat, v_hist):
+    def _score(self, rollout, s_hist, forecast: AgentForecast, route, window, s0, lat):
         cfg = self.config
         p = self.params
         n, t1 = rollout.shape[0], rollout.shape[1]
@@ -375,7 +375,7 @@ class ExpertPolicy(Policy):
         terms["ttc"] = (~ttc_bad).astype(float)
         on = self._drivable(rollout[:, ::5, :2], route, s_hist[:, ::5])
         terms["drivable"] = on.all(axis=1).astype(float)
-        prog_s, _ = route.project(rollout[:, -1, :2], s_hint=s_hist[:, -1])
+        prog_s, _ = window.project(rollout[:, -1, :2])
         progress = np.maximum(prog_s - s0, 0.0)
         safe = (terms["no_collision"] * terms["drivable"]) > 0
         best = progress[safe].max() if safe.any() else progress.max()

@@ -157,3 +157,18 @@ def test_speed_rule_matches_simulator():
     assert out[3] == pytest.approx(41.0 + 0.1 * (40.0 - 41.0))
     out = model.step([0, 0, 0, -41.0], -3.0, 0.0, 0.1)
     assert out[3] == pytest.approx(-41.0 + 0.1 * 1.0)
+
+
+@pytest.mark.parametrize("integrator", ["euler", "rk4"])
+def test_unvalidated_fast_path_gives_the_same_numbers(integrator):
+    model = KinematicBicycle(PARAMS, integrator=integrator)
+    rng = np.random.default_rng(4)
+    states, controls = _random_batch(rng, (5,))
+    accel, wheel = controls[:, 0, 0], controls[:, 0, 1]
+    np.testing.assert_array_equal(
+        model.step(states, accel, wheel, 0.1, validate=False), model.step(states, accel, wheel, 0.1)
+    )
+    fast = model.jacobians(states, accel, wheel, 0.1, validate=False)
+    slow = model.jacobians(states, accel, wheel, 0.1)
+    for a, b in zip(fast, slow, strict=True):
+        np.testing.assert_array_equal(a, b)
