@@ -64,7 +64,7 @@ class ExpertConfig:
     lane_change_time: float = 2.5
     idm_min_gap: float = 2.0
     idm_headway: float = 1.5
-    idm_accel: float = 1.5
+    idm_accel: float = 2.0
     idm_decel: float = 3.0
     stop_decel: float = 4.0
     preview_s: float = 3.0
@@ -126,6 +126,7 @@ class ExpertPolicy(Policy):
         self.last: Proposals | None = None
         self._s: float | None = None
         self._last_target: float | None = None
+        self._transition: tuple[float, float, float, float] | None = None
         self._lanes: LanePolylines | None = None
         self._network_id: int | None = None
 
@@ -135,6 +136,7 @@ class ExpertPolicy(Policy):
         self.last = None
         self._s = None
         self._last_target = None
+        self._transition = None
 
     # ------------------------------------------------------------------ geometry
     def _lane_cache(self, network) -> LanePolylines:
@@ -190,25 +192,37 @@ class ExpertPolicy(Policy):
         forecast = forecast_agents(road, ego, cfg.horizon_s, cfg.dt)
 
         # lateral targets, relative to the route lane centre (positive to the right)
-        targets = {0.0, width, -width, *cfg.small_offsets}
-        if abs(d0) > 0.5:
-            targets.add(round(d0, 1))
-        targets = np.array(sorted(targets))
+        targets = np.array(sorted({0.0, width, -width, *cfg.small_offsets}))
         profiles = [f"idm{f:.1f}" for f in cfg.speed_fractions] + ["stop"]
         lat = np.repeat(targets, len(profiles))
         prof = profiles * len(targets)
         n = lat.size
-        transition = max(20.0, cfg.lane_change_time * v0)
+        # each path blends from (start_s, start_d) to its target over `length` metres; the path
+        # chosen last step keeps its blend, so that replanning does not restart a lane change
+        start_s = np.full(n, s0)
+        start_d = np.full(n, d0)
+        length = np.full(n, max(20.0, cfg.lane_change_time * v0))
+        if self._transition is not None:
+            target, t_s, t_d, t_len = self._transition
+            same = np.abs(lat - target) < 0.05
+            u = np.clip((s0 - t_s) / t_len, 0.0, 1.0)
+            expected = t_d + (target - t_d) * _smoothstep(u)
+            if abs(expected - d0) < 1.0:
+                start_s[same], start_d[same], length[same] = t_s, t_d, t_len
+
+        def expand(values, s):
+            return values.reshape((-1,) + (1,) * (np.ndim(s) - 1))
 
         def offset_at(s):  # (P, ...) lateral offset of each proposal's path at route s
-            u = (s - s0) / transition
-            return d0 + (lat.reshape((-1,) + (1,) * (np.ndim(s) - 1)) - d0) * _smoothstep(u)
+            u = (s - expand(start_s, s)) / expand(length, s)
+            d_from = expand(start_d, s)
+            return d_from + (expand(lat, s) - d_from) * _smoothstep(u)
 
         # agent coordinates along the route
         if forecast.count:
             a_s, a_d = window.project(forecast.positions)
             a_heading_rel = forecast.headings - route.heading_at(a_s)
-            a_speed_along = forecast.speeds[:, None] * np.cos(a_heading_rel)
+            a_speed_along = forecast.speeds * np.cos(a_heading_rel)
         # longitudinal simulation (IDM / stop) along each path, in route s
         s = np.full(n, s0)
         v = np.full(n, v0)
@@ -264,7 +278,8 @@ class ExpertPolicy(Policy):
             s_hist[:, k + 1], v_hist[:, k + 1] = s, v
 
         d_hist = offset_at(s_hist)
-        dd_ds = (lat[:, None] - d0) * _smoothstep_slope((s_hist - s0) / transition) / transition
+        u_hist = (s_hist - start_s[:, None]) / length[:, None]
+        dd_ds = (lat - start_d)[:, None] * _smoothstep_slope(u_hist) / length[:, None]
         centre = route.position_at(s_hist)
         heading = route.heading_at(s_hist)
         normal = np.stack([-np.sin(heading), np.cos(heading)], axis=-1)
@@ -293,6 +308,17 @@ class ExpertPolicy(Policy):
         else:
             best = int(np.argmax(scores))
         self._last_target = float(lat[best])
+        if (
+            self._transition is None
+            or abs(self._transition[0] - lat[best]) > 0.05
+            or not (start_s[best] == self._transition[1])
+        ):
+            self._transition = (
+                float(lat[best]),
+                float(start_s[best]),
+                float(start_d[best]),
+                float(length[best]),
+            )
         return Proposals(lat, prof, reference, rollout, scores, terms, best)
 
     def _track_batch(self, state: np.ndarray, reference: np.ndarray) -> np.ndarray:

@@ -1,8 +1,9 @@
 """Forecasts of the other road users for the privileged expert.
 
-Each vehicle keeps its speed and follows its lane (its target lane while it changes lanes,
-with the lateral offset decaying), continuing onto the next lane of its own route; static
-objects stay put. Cheap, deterministic, and exact for traffic that cruises.
+Each vehicle keeps its current acceleration (braking down to a stop; speeding up for at most
+``accel_time_s``) and follows its lane (its target lane while it changes lanes, with the lateral
+offset decaying), continuing onto the next lane of its own route; static objects stay put.
+Cheap, deterministic, and exact for traffic that cruises or brakes steadily.
 """
 
 from __future__ import annotations
@@ -22,7 +23,8 @@ class AgentForecast:
     ----------
     positions : ndarray, shape (A, T+1, 2)
     headings : ndarray, shape (A, T+1)
-    speeds : ndarray, shape (A,)
+    speeds : ndarray, shape (A, T+1)
+        Forecast speed of each agent at each step.
     lengths, widths : ndarray, shape (A,)
     is_static : ndarray of bool, shape (A,)
     """
@@ -108,6 +110,7 @@ def forecast_agents(
     dt: float = 0.1,
     radius: float = 120.0,
     lateral_decay_s: float = 1.0,
+    accel_time_s: float = 1.0,
 ) -> AgentForecast:
     """Forecast every vehicle and object within ``radius`` of the ego.
 
@@ -123,6 +126,8 @@ def forecast_agents(
         Agents farther away are ignored [m].
     lateral_decay_s : float
         Time constant with which an agent's offset from its (target) lane centre decays [s].
+    accel_time_s : float
+        A positive acceleration is held this long, then the speed stays [s].
     """
     times = np.arange(0.0, horizon_s + 1e-9, dt)
     positions, headings, speeds, lengths, widths, static = [], [], [], [], [], []
@@ -133,8 +138,14 @@ def forecast_agents(
         if np.hypot(*(agent.position - ego.position)) > radius:
             continue
         speed = max(float(agent.speed), 0.0)
-        is_static = agent in road.objects or speed < 0.05
+        action = getattr(agent, "action", None) or {}
+        accel = float(action.get("acceleration", 0.0)) if isinstance(action, dict) else 0.0
+        is_static = agent in road.objects or (speed < 0.05 and accel <= 0.0)
+        held = np.minimum(times, accel_time_s) if accel > 0 else times
+        profile = np.maximum(speed + accel * held, 0.0)
+        distance = np.concatenate([[0.0], np.cumsum(0.5 * (profile[1:] + profile[:-1]) * dt)])
         if is_static:
+            profile = np.zeros_like(times)
             pos = np.broadcast_to(agent.position, (times.size, 2)).copy()
             head = np.full(times.size, float(agent.heading))
         else:
@@ -142,17 +153,17 @@ def forecast_agents(
                 index = getattr(agent, "target_lane_index", None) or agent.lane_index
                 _, d0 = network.get_lane(index).local_coordinates(agent.position)
                 offsets = d0 * np.exp(-times / lateral_decay_s)
-                pos, head = _follow_lanes(agent, network, speed * times, offsets)
+                pos, head = _follow_lanes(agent, network, distance, offsets)
             except (KeyError, IndexError, ValueError):
                 direction = np.array([math.cos(agent.heading), math.sin(agent.heading)])
-                pos = agent.position + (speed * times)[:, None] * direction
+                pos = agent.position + distance[:, None] * direction
                 head = np.full(times.size, float(agent.heading))
             # the first sample is where the agent is, not its lane's centre
             pos[0] = agent.position
             head[0] = agent.heading
         positions.append(pos)
         headings.append(head)
-        speeds.append(speed)
+        speeds.append(profile)
         lengths.append(float(agent.LENGTH))
         widths.append(float(agent.WIDTH))
         static.append(bool(is_static))

@@ -1,1 +1,1 @@
-"""Package placeholder; see DESIGN section 2."""
+"""Closed-loop simulation in highway-env: scenarios, routes, seeds and baseline policies."""
