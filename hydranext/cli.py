@@ -7,7 +7,6 @@ import sys
 from collections.abc import Sequence
 
 PENDING = {
-    "eval": "closed-loop evaluation in highway-env (the harness issue)",
     "collect": "expert data collection (the learned-decoders issue)",
     "train": "training of the learned decoders (the learned-decoders issue)",
     "ablate": "the paper's ablations (the planner issue)",
@@ -39,6 +38,48 @@ def _bench(args: argparse.Namespace) -> int:
     return _not_yet(f"bench {args.target}")
 
 
+def _eval(args: argparse.Namespace) -> int:
+    _pin_threads()
+    from planner.registry import POLICY_NAMES
+    from sim.evaluate import evaluate, format_table
+    from sim.scenarios import resolve_scenarios
+    from sim.seeds import EVAL_SEEDS, parse_seeds
+
+    policies = [p.strip() for p in args.policy.split(",") if p.strip()]
+    unknown = [p for p in policies if p not in POLICY_NAMES]
+    if unknown:
+        print(
+            f"unknown policy {unknown[0]!r}; choose from {', '.join(POLICY_NAMES)}", file=sys.stderr
+        )
+        return 2
+    try:
+        scenarios = resolve_scenarios(args.scenarios)
+        seeds = parse_seeds(args.seeds) if args.seeds else list(EVAL_SEEDS)
+    except ValueError as exc:
+        print(str(exc), file=sys.stderr)
+        return 2
+    if args.episodes is not None and args.episodes < 1:
+        print(f"--episodes must be at least 1, got {args.episodes}", file=sys.stderr)
+        return 2
+    if args.workers < 1:
+        print(f"--workers must be at least 1, got {args.workers}", file=sys.stderr)
+        return 2
+    results = evaluate(
+        policies,
+        scenarios,
+        seeds,
+        args.episodes,
+        args.out,
+        workers=args.workers,
+        executor=args.executor,
+        videos=args.video,
+    )
+    print(format_table(results))
+    if args.out:
+        print(f"results written to {args.out}/results.json and {args.out}/report.md")
+    return 0
+
+
 def _demo(args: argparse.Namespace) -> int:
     _pin_threads()
     from bench import trackers
@@ -60,6 +101,34 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--repeats", type=int, default=3, help="runs per reference")
     bench.set_defaults(func=_bench)
 
+    ev = sub.add_parser("eval", help="closed-loop evaluation in highway-env")
+    ev.add_argument(
+        "--policy",
+        default="idm,lane-mpc,expert",
+        help="comma-separated policy names (default: %(default)s)",
+    )
+    ev.add_argument("--scenarios", default="all", help="'all', a group, an id, or a comma list")
+    ev.add_argument(
+        "--episodes",
+        type=int,
+        default=None,
+        help="episodes per scenario (the first K of --seeds; default 2 without --seeds)",
+    )
+    ev.add_argument(
+        "--seeds", default=None, help="'A-B' (inclusive) or 'A,B,C'; default: the evaluation range"
+    )
+    ev.add_argument("--workers", type=int, default=1, help="parallel episodes")
+    ev.add_argument("--executor", choices=["local", "ray"], default="local")
+    ev.add_argument("--out", default="runs/eval", help="output directory (default: %(default)s)")
+    ev.add_argument(
+        "--video",
+        type=int,
+        default=0,
+        metavar="N",
+        help="save videos of the first N episodes per policy and scenario",
+    )
+    ev.set_defaults(func=_eval)
+
     demo = sub.add_parser("demo", help="the main job on the shipped defaults")
     demo.add_argument("--json", metavar="PATH", help="also write the JSON results here")
     demo.set_defaults(func=_demo)
@@ -76,6 +145,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args, extra = parser.parse_known_args(argv)
     if extra and not getattr(args, "pending", False):
         parser.error(f"unrecognized arguments: {' '.join(extra)}")
+    if args.command == "eval" and args.episodes is None and args.seeds is None:
+        args.episodes = 2
     if getattr(args, "repeats", 1) < 1:
         print(f"--repeats must be at least 1, got {args.repeats}", file=sys.stderr)
         return 2
