@@ -95,6 +95,7 @@ TRACKERS = {
     "mpc-casadi-sqp-n20": ("mpc-casadi", {"horizon": 20}),
     "mpc-casadi-ipopt-n20": ("mpc-casadi-ipopt", {"horizon": 20}),
 }
+"""Benchmark name -> (registered tracker, options); ``horizon`` becomes an ``MPCConfig``."""
 
 
 def run_closed_loop(tracker, scenario: Scenario, params: VehicleParams) -> dict[str, np.ndarray]:
@@ -158,7 +159,12 @@ def run(trackers: list[str] | None = None, repeats: int = 3) -> dict[str, dict]:
     for name in names:
         if name not in TRACKERS:
             raise ValueError(f"unknown benchmark tracker {name!r}; choose from {list(TRACKERS)}")
-        registry_name, kwargs = TRACKERS[name]
+        registry_name, options = TRACKERS[name]
+        kwargs = dict(options)
+        if "horizon" in kwargs:
+            from controllers.mpc_common import MPCConfig
+
+            kwargs["config"] = MPCConfig(horizon=kwargs.pop("horizon"))
         tracker = make_tracker(registry_name, params=params, dt=DT, **kwargs)
         per_ref = {}
         all_solve = []
