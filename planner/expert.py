@@ -5,7 +5,7 @@ offsets, the current offset) x longitudinal profiles (IDM towards fractions of t
 and an emergency stop), rolls each one out for 4 s with a batched tracking law on the bicycle
 against forecast traffic, scores them
 
-    score = NC x DA x (5 EP + 5 TTC + 2 C + 2 L) / 14
+    score = NC x DA x (5 EP + 5 TTC + 2 C + L) / 13
 
 (no at-fault collision, drivable area, ego progress, time to collision, comfort, and staying in
 the route lane), and tracks the best one with a tracker from :mod:`controllers`. It is the
@@ -41,7 +41,9 @@ class ExpertConfig:
     small_offsets : tuple of float
         Lateral offsets [m] from the route lane centre also proposed.
     lane_change_time : float
-        A lateral move takes ``max(20 m, lane_change_time * v)`` of road [s].
+        A lateral move takes ``max(20 m, lane_change_time * v)`` of road [s], with ``v`` the
+        speed expected during the move (the current one, plus up to 4 m/s if below the limit),
+        which keeps its lateral acceleration near 3 m/s^2.
     idm_min_gap, idm_headway, idm_accel, idm_decel : float
         IDM's minimum gap [m], time headway [s], maximum acceleration and comfortable
         deceleration [m/s^2].
@@ -61,7 +63,7 @@ class ExpertConfig:
     dt: float = 0.1
     speed_fractions: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8, 1.0)
     small_offsets: tuple[float, ...] = (-1.0, 1.0)
-    lane_change_time: float = 2.5
+    lane_change_time: float = 3.0
     idm_min_gap: float = 2.0
     idm_headway: float = 1.5
     idm_accel: float = 2.0
@@ -70,7 +72,7 @@ class ExpertConfig:
     preview_s: float = 3.0
     collision_margin: float = 0.25
     ttc_times: tuple[float, ...] = (0.5, 1.0)
-    weights: tuple[float, float, float, float] = (5.0, 5.0, 2.0, 2.0)
+    weights: tuple[float, float, float, float] = (5.0, 5.0, 2.0, 1.0)
     hysteresis: float = 0.03
     tracker: str = "lqr"
 
@@ -201,7 +203,8 @@ class ExpertPolicy(Policy):
         # chosen last step keeps its blend, so that replanning does not restart a lane change
         start_s = np.full(n, s0)
         start_d = np.full(n, d0)
-        length = np.full(n, max(20.0, cfg.lane_change_time * v0))
+        v_move = max(v0, min(float(route.speed_limit_at(s0)), v0 + 4.0))
+        length = np.full(n, max(20.0, cfg.lane_change_time * v_move))
         if self._transition is not None:
             target, t_s, t_d, t_len = self._transition
             same = np.abs(lat - target) < 0.05

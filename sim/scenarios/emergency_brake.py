@@ -66,6 +66,7 @@ class BrakeCutInEnv(StraightRoadScenario):
             brake_decel=uniform(self, 2.5, 4.5),
             brake_to_speed=cutter_speed - uniform(self, 3.0, 8.0),
             brake_hold_s=1.0,
+            cruise_until_lane_change=True,
         )
         keep_clear = ((cutter_x - 25.0, cutter_x + 25.0),)
         self.add_stream(

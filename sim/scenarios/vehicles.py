@@ -131,6 +131,10 @@ class ScriptedVehicle(IDMVehicle):
     blind : bool
         If true, the vehicle ignores vehicles ahead (cruise control only): a lead that does not
         slow for the obstacle it will swerve around.
+    cruise_until_lane_change : bool
+        If true, the vehicle holds its speed (cruise control) through its scripted lane change
+        until its scripted braking starts, so that the gap and closing speed of a cut-in are the
+        ones the script set up, not whatever its old lane's traffic made of them.
     """
 
     def __init__(
@@ -148,6 +152,7 @@ class ScriptedVehicle(IDMVehicle):
         brake_to_speed: float = 0.0,
         brake_hold_s: float = 1.0,
         blind: bool = False,
+        cruise_until_lane_change: bool = False,
     ) -> None:
         super().__init__(road, position, heading, speed, target_speed=target_speed)
         if (lane_change_time is not None or lane_change_x is not None) and lane_change_to is None:
@@ -167,6 +172,7 @@ class ScriptedVehicle(IDMVehicle):
         self.brake_phase = "before" if brake_time is not None else "none"
         self.hold_until = np.inf
         self.blind = blind
+        self.cruise_until_lane_change = cruise_until_lane_change
         self.color = HAZARD_COLOR
 
     def _lane_change_due(self) -> bool:
@@ -184,7 +190,8 @@ class ScriptedVehicle(IDMVehicle):
             _from, _to, _ = self.lane_index
             self.target_lane_index = (_from, _to, int(self.lane_change_to))
             self.lane_change_done = True
-        if self.blind:
+        cruising = self.cruise_until_lane_change and self.brake_phase in ("before", "none")
+        if self.blind or cruising:
             self.follow_road()
             steering = np.clip(
                 self.steering_control(self.target_lane_index),
