@@ -46,6 +46,16 @@ def _eval(args: argparse.Namespace) -> int:
     from sim.seeds import EVAL_SEEDS, parse_seeds
 
     policies = [p.strip() for p in args.policy.split(",") if p.strip()]
+    if not policies:
+        print(
+            f"empty policy selection {args.policy!r}; choose from {', '.join(POLICY_NAMES)}",
+            file=sys.stderr,
+        )
+        return 2
+    duplicated = sorted({p for p in policies if policies.count(p) > 1})
+    if duplicated:
+        print(f"duplicated policy {duplicated[0]!r} in {args.policy!r}", file=sys.stderr)
+        return 2
     unknown = [p for p in policies if p not in POLICY_NAMES]
     if unknown:
         print(
@@ -63,6 +73,9 @@ def _eval(args: argparse.Namespace) -> int:
         return 2
     if args.workers < 1:
         print(f"--workers must be at least 1, got {args.workers}", file=sys.stderr)
+        return 2
+    if args.video < 0:
+        print(f"--video must be at least 0, got {args.video}", file=sys.stderr)
         return 2
     results = evaluate(
         policies,

@@ -9,7 +9,10 @@ Outputs, all under one directory and written atomically:
   cache that makes an interrupted evaluation resume where it stopped);
 - ``report.md`` and ``plots/``; ``videos/`` when asked for.
 
-Everything but the planning latency is a deterministic function of the seeds.
+Everything but the planning latency is a deterministic function of the seeds: ``episodes.json``
+does not depend on the machine, the worker count or the executor, and ``results.json`` differs
+between runs only in ``latency_ms``. The wall-clock planning times themselves live in the
+episode cache (``planning_ms``), and ``report.md`` prints the latency columns.
 """
 
 from __future__ import annotations
@@ -64,10 +67,62 @@ def _dumps(data) -> str:
     return json.dumps(data, indent=2, sort_keys=True, default=_json_default, allow_nan=True)
 
 
+RECORD_KEYS: frozenset[str] = frozenset(
+    {*EpisodeMetrics.__dataclass_fields__, "planning_ms", "events"}
+)
+"""The keys of an episode record (and of its cache file)."""
+
+
+def load_cached_record(path: Path, job: Job) -> dict | None:
+    """Return the cached record of ``job`` at ``path``, or ``None`` if it must be recomputed.
+
+    Parameters
+    ----------
+    path : Path
+        The cache file, ``episodes/POLICY/SCENARIO__SEED.json``.
+    job : Job
+        The episode the file should describe.
+
+    Returns
+    -------
+    dict or None
+        The record; ``None`` when the file is missing, unreadable, not JSON, not an object,
+        lacks one of :data:`RECORD_KEYS`, or describes another policy, scenario or seed.
+    """
+    try:
+        record = json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, ValueError):
+        return None
+    if not isinstance(record, dict) or not RECORD_KEYS <= record.keys():
+        return None
+    if (record["policy"], record["scenario_id"], record["seed"]) != (
+        job.policy,
+        job.scenario_id,
+        job.seed,
+    ):
+        return None
+    return record
+
+
 def run_job(job: Job, out_dir: str | None) -> dict:
     """Run one episode and return its metrics (plus planning times); cache it under ``out_dir``.
 
-    A top-level function so that process pools and Ray can ship it.
+    A top-level function so that process pools and Ray can ship it. A valid cache file is
+    reused (unless the job wants a video); a corrupted or incomplete one is recomputed and
+    overwritten.
+
+    Parameters
+    ----------
+    job : Job
+        The episode.
+    out_dir : str or None
+        The evaluation directory; ``None`` runs without a cache.
+
+    Returns
+    -------
+    dict
+        The episode's metrics (:class:`~sim.metrics.EpisodeMetrics` fields) plus
+        ``planning_ms`` (wall time per policy call) and ``events``.
     """
     import torch
 
@@ -78,8 +133,10 @@ def run_job(job: Job, out_dir: str | None) -> dict:
     cache = None
     if out_dir is not None:
         cache = Path(out_dir) / "episodes" / job.policy / f"{job.key}.json"
-        if cache.exists() and not job.video:
-            return json.loads(cache.read_text())
+        if not job.video:
+            cached = load_cached_record(cache, job)
+            if cached is not None:
+                return cached
     policy = make_policy(job.policy)
     result = run_episode(policy, job.scenario_id, job.seed, render=job.video)
     record = result.metrics.to_dict()
@@ -143,6 +200,8 @@ class RayExecutor:
             raise RuntimeError(
                 "the ray executor needs the optional dependency: pip install -e '.[ray]'"
             ) from exc
+        if workers < 1:
+            raise ValueError(f"workers must be at least 1, got {workers}")
         self.ray = ray
         self.workers = workers
         if not ray.is_initialized():
@@ -185,10 +244,43 @@ def build_jobs(
     episodes: int | None,
     videos: int = 0,
 ) -> list[Job]:
-    """Return the jobs: every policy on every scenario with the first ``episodes`` seeds."""
-    chosen = seeds if episodes is None else seeds[:episodes]
+    """Return the jobs: every policy on every scenario with the first ``episodes`` seeds.
+
+    Parameters
+    ----------
+    policies, scenarios : iterable of str
+        Policy names and scenario ids.
+    seeds : list of int
+        Reset seeds, in order.
+    episodes : int or None
+        Use the first ``episodes`` seeds (all of them if ``None``).
+    videos : int
+        Render the first ``videos`` episodes of every (policy, scenario).
+
+    Returns
+    -------
+    list of Job
+
+    Raises
+    ------
+    ValueError
+        On no policies, no scenarios, no seeds, ``episodes < 1``, or duplicated policies,
+        scenarios or seeds.
+    """
+    policies, scenarios = list(policies), list(scenarios)
+    if not policies:
+        raise ValueError("no policies selected")
+    if not scenarios:
+        raise ValueError("no scenarios selected")
+    if episodes is not None and episodes < 1:
+        raise ValueError(f"episodes must be at least 1, got {episodes}")
+    chosen = [int(seed) for seed in (seeds if episodes is None else seeds[:episodes])]
     if not chosen:
         raise ValueError("no seeds selected")
+    for what, items in (("policies", policies), ("scenarios", scenarios), ("seeds", chosen)):
+        duplicated = sorted({item for item in items if items.count(item) > 1})
+        if duplicated:
+            raise ValueError(f"duplicated {what} {duplicated}: their episodes would count twice")
     jobs = []
     for policy in policies:
         for scenario in scenarios:
@@ -256,22 +348,65 @@ def evaluate(
     videos: int = 0,
     show_progress: bool = True,
 ) -> dict:
-    """Run the evaluation and write its outputs; return the ``results.json`` content."""
+    """Run the evaluation and write its outputs; return the ``results.json`` content.
+
+    Parameters
+    ----------
+    policies : list of str
+        Registered policy names (:data:`planner.registry.POLICY_NAMES`).
+    scenarios : list of str
+        Scenario ids; the ``"hydranext/"`` namespace may be omitted (it is added).
+    seeds : list of int
+        Reset seeds, in order.
+    episodes : int or None
+        Episodes per scenario: the first ``episodes`` seeds (all if ``None``).
+    out_dir : str or None
+        Where the outputs and the episode cache go; ``None`` writes nothing.
+    workers : int
+        Parallel episodes.
+    executor : {"local", "ray"}
+        A process pool on this machine, or Ray tasks.
+    videos : int
+        Save GIFs of the first ``videos`` episodes per policy and scenario.
+    show_progress : bool
+        Show a progress bar.
+
+    Returns
+    -------
+    dict
+        ``{"policies": {NAME: aggregate}, "config": {...}}`` (see :func:`sim.metrics.aggregate`).
+
+    Raises
+    ------
+    ValueError
+        On an unknown policy, scenario or executor, an invalid selection (see
+        :func:`build_jobs`) or ``workers < 1``, before any episode runs.
+    """
     from planner.registry import make_policy
+    from sim.scenarios import SCENARIOS
 
     for name in policies:
         make_policy(name)  # fail fast on an unknown name
+    canonical = []
+    for scenario in scenarios:
+        if scenario not in SCENARIOS and f"hydranext/{scenario}" in SCENARIOS:
+            scenario = f"hydranext/{scenario}"
+        if scenario not in SCENARIOS:
+            raise ValueError(f"unknown scenario {scenario!r}; valid ids: {', '.join(SCENARIOS)}")
+        canonical.append(scenario)
+    scenarios = canonical
     jobs = build_jobs(policies, scenarios, seeds, episodes, videos)
+    runner = make_executor(executor, workers)
     bar = None
     if show_progress:
         from tqdm import tqdm
 
         bar = tqdm(total=len(jobs), desc="episodes", unit="ep")
-    records = make_executor(executor, workers).map(
-        jobs, out_dir, (lambda: bar.update(1)) if bar else (lambda: None)
-    )
-    if bar:
-        bar.close()
+    try:
+        records = runner.map(jobs, out_dir, (lambda: bar.update(1)) if bar else (lambda: None))
+    finally:
+        if bar:
+            bar.close()
     results = summarise(records)
     results["config"] = {
         "policies": policies,
