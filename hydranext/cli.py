@@ -35,6 +35,12 @@ def _bench(args: argparse.Namespace) -> int:
         names = args.trackers.split(",") if args.trackers else None
         trackers.main(args.json, names, args.repeats)
         return 0
+    if args.target == "sim":
+        from bench import sim
+
+        policies = args.policies.split(",") if args.policies else ["idm", "expert"]
+        sim.main(args.json, policies, args.repeats)
+        return 0
     return _not_yet(f"bench {args.target}")
 
 
@@ -111,7 +117,13 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("target", choices=["trackers", "planner", "sim"])
     bench.add_argument("--json", metavar="PATH", help="also write the JSON results here")
     bench.add_argument("--trackers", help="comma-separated subset (trackers benchmark)")
-    bench.add_argument("--repeats", type=int, default=3, help="runs per reference")
+    bench.add_argument(
+        "--repeats",
+        type=int,
+        default=3,
+        help="runs per reference (trackers) or episodes per scenario (sim)",
+    )
+    bench.add_argument("--policies", help="comma-separated policies (sim benchmark)")
     bench.set_defaults(func=_bench)
 
     ev = sub.add_parser("eval", help="closed-loop evaluation in highway-env")

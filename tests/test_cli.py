@@ -34,3 +34,14 @@ def test_unknown_tracker_is_named():
     with pytest.raises(ValueError, match="nonsense"):
         make_tracker("nonsense")
     assert "mpc-osqp" in TRACKER_NAMES
+
+
+def test_bench_sim_reports_steps_per_second():
+    from bench import sim
+
+    res = sim.run(["idm"], episodes=1, scenarios=["hydranext/brake-lead-v0"])
+    row = res["hydranext/brake-lead-v0"]
+    assert set(row) == {"zero-action", "idm"}
+    for entry in row.values():
+        assert entry["steps_per_s"] > 0 and 0 < entry["simulator_share"] <= 1
+    assert "brake-lead" in sim.format_table(res)
