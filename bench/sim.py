@@ -1,6 +1,7 @@
 """Closed-loop speed: highway-env steps per second with and without a policy in the loop.
 
-Run it with ``hydranext bench sim [--policies idm,expert] [--episodes 2] --json PATH``.
+Run it with ``hydranext bench sim [--policies idm,expert] [--repeats 2] --json PATH``
+(``--repeats`` is the number of episodes per scenario).
 For each scenario it times (a) the simulator alone, stepping with a zero action, and (b) the
 full closed loop of each policy: observation, policy, actuation and simulator step. Figures are
 medians over episodes of steps per wall-clock second, threads pinned to one.
@@ -8,12 +9,11 @@ medians over episodes of steps per wall-clock second, threads pinned to one.
 
 from __future__ import annotations
 
-import json
 import time
-from pathlib import Path
 
 import numpy as np
 
+from bench.report import emit
 from dynamics import ActuationMap
 from planner.policy import EpisodeContext
 from planner.registry import make_policy
@@ -100,13 +100,4 @@ def format_table(results: dict) -> str:
 def main(json_path: str | None, policies: list[str], episodes: int) -> dict:
     """Run, print the table and JSON, optionally write the JSON atomically."""
     results = run(policies, episodes)
-    print(format_table(results))
-    text = json.dumps(results, indent=2)
-    print(text)
-    if json_path:
-        path = Path(json_path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        tmp.write_text(text)
-        tmp.replace(path)
-    return results
+    return emit(results, format_table(results), json_path)

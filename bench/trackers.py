@@ -5,14 +5,13 @@ Run it with ``hydranext bench trackers --json PATH`` (threads are pinned to one)
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
+from bench.report import emit
 from controllers.base import ReferenceTrajectory
 from controllers.registry import make_tracker
 from dynamics import KinematicBicycle, VehicleParams
@@ -209,13 +208,4 @@ def format_table(results: dict[str, dict]) -> str:
 def main(json_path: str | None = None, trackers: list[str] | None = None, repeats: int = 3) -> dict:
     """Run the benchmark, print the table and JSON, and optionally write the JSON."""
     results = run(trackers, repeats)
-    print(format_table(results))
-    text = json.dumps(results, indent=2)
-    print(text)
-    if json_path:
-        path = Path(json_path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        tmp.write_text(text)
-        tmp.replace(path)
-    return results
+    return emit(results, format_table(results), json_path)
