@@ -17,9 +17,7 @@ def _lane(tracker: str) -> Callable[[], Policy]:
     def build() -> Policy:
         from planner.lane_follow import LaneFollowPolicy
 
-        policy = LaneFollowPolicy(tracker)
-        policy.name = f"lane-{tracker.split('-')[0]}"
-        return policy
+        return LaneFollowPolicy(tracker)
 
     return build
 

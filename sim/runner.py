@@ -9,7 +9,7 @@ import numpy as np
 
 from dynamics import ActuationMap, Control, VehicleParams
 from sim.infractions import InfractionMonitor, traffic_speed
-from sim.metrics import EpisodeMetrics, EpisodeTrace, score_episode
+from sim.metrics import EpisodeMetrics, EpisodeTrace, Infraction, score_episode
 from sim.observation import ObservationBuilder
 
 POLICY_FREQUENCY = 10
@@ -113,8 +113,6 @@ def run_episode(
                 break
         infractions = list(monitor.infractions)
         if termination == "timeout":
-            from sim.metrics import Infraction
-
             infractions.append(Infraction("timeout", step * DT, "time limit reached"))
         trace = EpisodeTrace(
             scenario_id=scenario_id,
