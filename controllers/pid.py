@@ -27,6 +27,7 @@ import numpy as np
 
 from controllers.base import ReferenceTrajectory, Tracker, TrackerOutput, TrackerStatus
 from dynamics import ActuationMap, Control, VehicleParams
+from dynamics.frames import world_to_ego
 
 
 class WindowPID:
@@ -126,13 +127,6 @@ class PIDConfig:
             raise ValueError(f"num_waypoints must be at least 2, got {self.num_waypoints}")
 
 
-def to_ego_frame(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
-    """Express world-frame points (..., 2) in the frame of ``pose = [x, y, yaw]``."""
-    c, s = math.cos(pose[2]), math.sin(pose[2])
-    d = np.asarray(points, dtype=float) - pose[:2]
-    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
-
-
 class PIDTracker(Tracker):
     """TCP / Hydra-NeXt waypoint PID behind the tracker interface.
 
@@ -201,6 +195,6 @@ class PIDTracker(Tracker):
         c = self.config
         times = c.waypoint_spacing * np.arange(1, c.num_waypoints + 1)
         world = reference.sample(times)[:, :2]
-        control = self.control_from_waypoints(to_ego_frame(world, state[:3]), float(state[3]))
+        control = self.control_from_waypoints(world_to_ego(world, state[:3]), float(state[3]))
         accel, wheel = self.actuation.to_physical(control.as_array(), state[3])
         return TrackerOutput(float(accel), float(wheel), TrackerStatus(), control=control)

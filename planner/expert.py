@@ -144,12 +144,6 @@ class ExpertPolicy(Policy):
     def _lane_cache(self, network) -> LanePolylines:
         if self._lanes is None or self._network_id != id(network):
             self._lanes = LanePolylines(network, 2.0)
-            widths = []
-            for idx in self._lanes.lane_indices:
-                lane = network.get_lane(idx)
-                n = self._lanes.ends[len(widths)] - self._lanes.starts[len(widths)]
-                widths.append(np.full(n, float(lane.width_at(0.0))))
-            self._lane_width = np.concatenate(widths)
             self._network_id = id(network)
         return self._lanes
 
@@ -164,7 +158,7 @@ class ExpertPolicy(Policy):
             d2 = ((flat[:, None, :] - lanes.points[near][None, :, :]) ** 2).sum(-1)
             nearest = d2.argmin(axis=1)
             dist = np.sqrt(d2[np.arange(flat.shape[0]), nearest])
-            on_lane = dist <= 0.5 * self._lane_width[near][nearest] + 0.9
+            on_lane = dist <= 0.5 * lanes.widths[near][nearest] + 0.9
         else:
             on_lane = np.zeros(flat.shape[0], dtype=bool)
         # the route's own centreline counts, e.g. where it bridges a gap between lanes

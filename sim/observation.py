@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dynamics.frames import world_to_ego
+
 NAV_COMMANDS = ("left", "straight", "right")
 AGENT_FEATURES = ("x", "y", "cos_yaw", "sin_yaw", "vx", "vy", "length", "width", "is_static")
 LANE_FEATURES = ("x", "y", "cos_yaw", "sin_yaw", "speed_limit")
@@ -127,26 +129,6 @@ class Observation:
     time: float
 
 
-def world_to_ego(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
-    """Express world points (..., 2) in the frame of ``pose = [x, y, yaw]``."""
-    c, s = math.cos(pose[2]), math.sin(pose[2])
-    d = np.asarray(points, dtype=float) - np.asarray(pose[:2], dtype=float)
-    out = np.empty(d.shape)
-    out[..., 0] = c * d[..., 0] + s * d[..., 1]
-    out[..., 1] = -s * d[..., 0] + c * d[..., 1]
-    return out
-
-
-def ego_to_world(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`world_to_ego`."""
-    c, s = math.cos(pose[2]), math.sin(pose[2])
-    p = np.asarray(points, dtype=float)
-    out = np.empty(p.shape)
-    out[..., 0] = pose[0] + c * p[..., 0] - s * p[..., 1]
-    out[..., 1] = pose[1] + s * p[..., 0] + c * p[..., 1]
-    return out
-
-
 class LanePolylines:
     """All lanes of a road network sampled every ``spacing`` metres, concatenated.
 
@@ -159,7 +141,7 @@ class LanePolylines:
     """
 
     def __init__(self, network, spacing: float) -> None:
-        points, headings, limits, starts = [], [], [], [0]
+        points, headings, limits, widths, starts = [], [], [], [], [0]
         self.lane_indices = []
         for _from, tos in network.graph.items():
             for _to, lanes in tos.items():
@@ -170,11 +152,13 @@ class LanePolylines:
                     headings.append(np.array([lane.heading_at(si) for si in s]))
                     limit = lane.speed_limit if lane.speed_limit is not None else np.nan
                     limits.append(np.full(n, float(limit)))
+                    widths.append(np.full(n, float(lane.width_at(0.0))))
                     starts.append(starts[-1] + n)
                     self.lane_indices.append((_from, _to, i))
         self.points = np.concatenate(points)
         self.headings = np.concatenate(headings)
         self.speed_limits = np.nan_to_num(np.concatenate(limits), nan=0.0)
+        self.widths = np.concatenate(widths)
         self.starts = np.array(starts[:-1])
         self.ends = np.array(starts[1:])
 

@@ -7,8 +7,9 @@ import pytest
 
 from bench.trackers import SCENARIOS, run_closed_loop, summarise
 from controllers.base import ReferenceTrajectory
-from controllers.pid import PIDConfig, PIDTracker, WindowPID, to_ego_frame
+from controllers.pid import PIDConfig, PIDTracker, WindowPID
 from dynamics import VehicleParams
+from dynamics.frames import world_to_ego
 
 
 def test_window_pid_matches_hand_computation():
@@ -68,8 +69,8 @@ def test_steer_is_read_as_a_fixed_wheel_angle_fraction():
 def test_ego_frame_is_a_rotation():
     pose = np.array([10.0, 5.0, math.pi / 2])
     # a point 3 m ahead of a car facing +y lies at ego (3, 0); 2 m towards world -x is ego +y
-    np.testing.assert_allclose(to_ego_frame([[10.0, 8.0]], pose), [[3.0, 0.0]], atol=1e-12)
-    np.testing.assert_allclose(to_ego_frame([[8.0, 5.0]], pose), [[0.0, 2.0]], atol=1e-12)
+    np.testing.assert_allclose(world_to_ego([[10.0, 8.0]], pose), [[3.0, 0.0]], atol=1e-12)
+    np.testing.assert_allclose(world_to_ego([[8.0, 5.0]], pose), [[0.0, 2.0]], atol=1e-12)
 
 
 def test_track_reads_waypoints_from_reference():

@@ -7,13 +7,8 @@ import highway_env  # noqa: F401
 import numpy as np
 import pytest
 
-from sim.observation import (
-    AGENT_FEATURES,
-    ObservationBuilder,
-    ObservationConfig,
-    ego_to_world,
-    world_to_ego,
-)
+from dynamics.frames import ego_to_world, world_to_ego
+from sim.observation import AGENT_FEATURES, ObservationBuilder, ObservationConfig
 
 
 @pytest.fixture(scope="module")
