@@ -116,6 +116,8 @@ class Observation:
         Route centreline ahead, ego frame.
     time : float
         Simulation time [s].
+    lane_width : ndarray, shape (M, P), optional
+        Width of the lane at each polyline point [m] (0 where masked); for labels.
     """
 
     ego_state: np.ndarray
@@ -127,6 +129,7 @@ class Observation:
     lane_mask: np.ndarray
     route: np.ndarray
     time: float
+    lane_width: np.ndarray | None = None
 
 
 class LanePolylines:
@@ -217,7 +220,7 @@ class ObservationBuilder:
             raise ValueError(f"ego state contains NaN or infinity: {ego_state}")
 
         agents, agent_mask, agent_ids = self._agents(road, ego, pose)
-        lanes, lane_mask = self._lane_tokens(road.network, pose)
+        lanes, lane_mask, lane_width = self.lane_tokens(road.network, pose)
         route_pts, target, command, limit = self._route(route, ego, pose)
 
         accel = 0.0 if self._prev_speed is None else (speed - self._prev_speed) / dt
@@ -238,6 +241,7 @@ class ObservationBuilder:
             lane_mask,
             route_pts,
             float(time),
+            lane_width,
         )
 
     # ------------------------------------------------------------------ parts
@@ -278,7 +282,8 @@ class ObservationBuilder:
         ids[:m] = order
         return agents, mask, ids
 
-    def _lane_tokens(self, network, pose):
+    def lane_tokens(self, network, pose: np.ndarray):
+        """Return the lane tokens, mask and widths around ``pose`` (world ``[x, y, yaw]``)."""
         cfg = self.config
         lanes = self.lane_polylines(network)
         d = lanes.points - pose[:2]
@@ -288,8 +293,9 @@ class ObservationBuilder:
         order = order[nearest[order] <= cfg.lane_radius**2]
         tokens = np.zeros((cfg.num_lanes, cfg.lane_points, len(LANE_FEATURES)))
         mask = np.zeros((cfg.num_lanes, cfg.lane_points), dtype=bool)
+        width = np.zeros((cfg.num_lanes, cfg.lane_points))
         if order.size == 0:
-            return tokens, mask
+            return tokens, mask, width
         # index of each chosen lane's nearest point, then a window of P points around it
         idx = np.empty(order.size, dtype=int)
         for j, lane in enumerate(order):
@@ -308,7 +314,8 @@ class ObservationBuilder:
         tokens[:m, :, 4] = lanes.speed_limits[gather]
         tokens[:m] *= valid[..., None]
         mask[:m] = valid
-        return tokens, mask
+        width[:m] = lanes.widths[gather] * valid
+        return tokens, mask, width
 
     def _route(self, route, ego, pose):
         cfg = self.config

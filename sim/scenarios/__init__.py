@@ -29,13 +29,14 @@ import gymnasium as gym
 from gymnasium.envs.registration import register
 from gymnasium.envs.registration import registry as gym_registry
 
-from sim.scenarios.registry import GROUPS, SCENARIOS, resolve_scenarios
+from sim.scenarios.registry import GROUPS, SCENARIO_IDS, SCENARIOS, resolve_scenarios
 from sim.scenarios.spec import GROUP_NAMES, ScenarioSpec, SpeedLimitZone
 
 __all__ = [
     "GROUPS",
     "GROUP_NAMES",
     "SCENARIOS",
+    "SCENARIO_IDS",
     "ScenarioSpec",
     "SpeedLimitZone",
     "make_env",

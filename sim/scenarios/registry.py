@@ -95,6 +95,9 @@ _SPECS: tuple[ScenarioSpec, ...] = (
 SCENARIOS: dict[str, ScenarioSpec] = {spec.id: spec for spec in _SPECS}
 """Every scenario, by gymnasium id."""
 
+SCENARIO_IDS: tuple[str, ...] = tuple(SCENARIOS)
+"""Scenario ids in a fixed order (datasets store a scenario as its index here)."""
+
 GROUPS: dict[str, list[str]] = {
     group: [spec.id for spec in _SPECS if spec.group == group] for group in GROUP_NAMES
 }

@@ -1,0 +1,203 @@
+"""Expert data collection: shards, manifest, resume, validation, label alignment."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+import learned.collect as collect_mod
+from dynamics import Control
+from learned.collect import CollectConfig, collect, load_collection, load_shard, shard_name
+from learned.recorder import EpisodeLog, PerturbationConfig, _Step, episode_samples
+from learned.schema import FUTURE_STEPS, sample_fields, validate_sample_arrays
+
+SCENARIO = "hydranext/signs-yield-v0"
+
+
+def small_config() -> CollectConfig:
+    return CollectConfig(scenarios=(SCENARIO,), seeds=(3, 4), shard_episodes=1, sample_every=3)
+
+
+@pytest.fixture(scope="module")
+def collection(tmp_path_factory):
+    out = tmp_path_factory.mktemp("collection")
+    manifest = collect(small_config(), out, workers=1, progress=False)
+    return out, manifest
+
+
+def test_collection_is_complete_and_valid(collection):
+    out, manifest = collection
+    assert manifest["complete"] and manifest["shards_total"] == 2
+    arrays, loaded = load_collection(out)
+    assert loaded["content_hash"] == manifest["content_hash"]
+    assert arrays["step"].shape[0] == manifest["samples"] > 0
+    assert set(np.unique(arrays["seed"])) <= {3, 4}
+    assert np.all(arrays["step"] % 3 == 0)
+    # brake and throttle are exclusive, values in range
+    ctrl = arrays["ctrl_seq"]
+    assert set(np.unique(ctrl[..., 0])) <= {0.0, 1.0}
+    assert np.all((ctrl[..., 1] >= 0) & (ctrl[..., 1] <= 1))
+    assert np.all(np.abs(ctrl[..., 2]) <= 1)
+
+
+def test_labels_are_the_realised_future(collection):
+    out, _ = collection
+    arrays, _ = load_collection(out)
+    # traj is the 2 Hz subsample of the 10 Hz future
+    np.testing.assert_array_equal(arrays["traj"], arrays["ego_future"][:, 4::5, :3])
+    np.testing.assert_array_equal(arrays["ctrl"][:, 0], arrays["ctrl_seq"][:, 0])
+    # a sample's future, taken back to the world frame, is a later sample's present state
+    pairs = zip(arrays["seed"], arrays["step"], strict=True)
+    by_step = {(int(s), int(t)): i for i, (s, t) in enumerate(pairs)}
+    checked = 0
+    for (seed, step), i in by_step.items():
+        j = by_step.get((seed, step + 3))
+        if j is None:
+            continue
+        x, y, yaw, _ = arrays["ego_state_world"][i]
+        fx, fy = arrays["ego_future"][i, 2, :2]
+        c, s = np.cos(yaw), np.sin(yaw)
+        world = np.array([x + fx * c - fy * s, y + fx * s + fy * c])
+        np.testing.assert_allclose(world, arrays["ego_state_world"][j, :2], atol=1e-3)
+        checked += 1
+    assert checked > 5
+
+
+def test_resume_redoes_only_missing_shards(collection, tmp_path, monkeypatch):
+    src, manifest = collection
+    out = tmp_path / "resume"
+    shutil.copytree(src, out)
+    # interrupt: shard 1 never finished, the manifest lists only shard 0
+    (out / shard_name(1)).unlink()
+    data = json.loads((out / "manifest.json").read_text())
+    data["shards"] = [e for e in data["shards"] if e["name"] == shard_name(0)]
+    data["complete"] = False
+    (out / "manifest.json").write_text(json.dumps(data))
+    with pytest.raises(ValueError, match="incomplete"):
+        load_collection(out)
+    calls = []
+    real = collect_mod.collect_shard
+
+    def counting(config_json, index, out_dir):
+        calls.append(index)
+        return real(config_json, index, out_dir)
+
+    monkeypatch.setattr(collect_mod, "collect_shard", counting)
+    resumed = collect(small_config(), out, workers=1, progress=False)
+    assert calls == [1]
+    # deterministic: the redone shard is byte-identical, so the content hash is the same
+    assert resumed["content_hash"] == manifest["content_hash"]
+    assert resumed["samples"] == manifest["samples"]
+
+
+def test_finished_but_unlisted_shard_is_adopted(collection, tmp_path, monkeypatch):
+    src, manifest = collection
+    out = tmp_path / "adopt"
+    shutil.copytree(src, out)
+    data = json.loads((out / "manifest.json").read_text())
+    data["shards"] = data["shards"][:1]
+    (out / "manifest.json").write_text(json.dumps(data))
+    monkeypatch.setattr(collect_mod, "collect_shard", lambda *a: pytest.fail("should not rerun"))
+    adopted = collect(small_config(), out, workers=1, progress=False)
+    assert adopted["complete"] and adopted["content_hash"] == manifest["content_hash"]
+
+
+def test_corrupt_shard_is_named(collection, tmp_path):
+    src, _ = collection
+    out = tmp_path / "corrupt"
+    shutil.copytree(src, out)
+    shard = out / shard_name(1)
+    shard.write_bytes(shard.read_bytes()[:1000])
+    with pytest.raises(ValueError, match=shard_name(1)):
+        load_collection(out)
+    with pytest.raises(ValueError, match="unreadable shard"):
+        load_shard(shard)
+
+
+def test_other_config_in_same_directory_is_refused(collection, tmp_path):
+    src, _ = collection
+    out = tmp_path / "other"
+    shutil.copytree(src, out)
+    other = CollectConfig(scenarios=(SCENARIO,), seeds=(3, 5), shard_episodes=1, sample_every=3)
+    with pytest.raises(ValueError, match="different config"):
+        collect(other, out, workers=1, progress=False)
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="unknown scenario 'nope'"):
+        CollectConfig(scenarios=("nope",), seeds=(1,))
+    with pytest.raises(ValueError, match="repeat"):
+        CollectConfig(scenarios=(SCENARIO,), seeds=(1, 1))
+    with pytest.raises(ValueError, match="sample_every"):
+        CollectConfig(scenarios=(SCENARIO,), seeds=(1,), sample_every=0)
+    with pytest.raises(ValueError, match="start_probability"):
+        PerturbationConfig(start_probability=2.0)
+
+
+def test_schema_validation_names_the_field(collection):
+    out, _ = collection
+    arrays = load_shard(out / shard_name(0))
+    bad = dict(arrays)
+    bad["traj"] = bad["traj"].copy()
+    bad["traj"][0, 0, 0] = np.nan
+    with pytest.raises(ValueError, match="'traj' has NaN"):
+        validate_sample_arrays(bad, "x")
+    bad = dict(arrays)
+    bad["agents"] = bad["agents"][:, :3]
+    with pytest.raises(ValueError, match="'agents' has shape"):
+        validate_sample_arrays(bad, "x")
+    bad = dict(arrays)
+    del bad["ctrl"]
+    with pytest.raises(ValueError, match="missing fields"):
+        validate_sample_arrays(bad, "x")
+
+
+def _synthetic_log(n: int, perturbed: set[int]) -> EpisodeLog:
+    from sim.observation import ObservationConfig
+
+    cfg = ObservationConfig()
+    fields = sample_fields()
+    log = EpisodeLog()
+    for t in range(n):
+        obs = type("Obs", (), {})()
+        obs.ego_state = np.array([2.0 * t, 0.0, 0.0, 20.0])
+        obs.ego = np.zeros(fields["ego"].shape)
+        obs.agents = np.zeros((cfg.num_agents, 9))
+        obs.agent_mask = np.zeros(cfg.num_agents, dtype=bool)
+        obs.lanes = np.zeros(fields["lanes"].shape)
+        obs.lane_mask = np.zeros(fields["lane_mask"].shape, dtype=bool)
+        obs.route = np.zeros(fields["route"].shape)
+        keys = [-1] * cfg.num_agents
+        keys[0] = 11  # one agent, 10 m ahead, exists until step 20
+        world = {11: (2.0 * t + 10.0, 0.0, 0.0)} if t < 20 else {}
+        obs.agent_mask[0] = True
+        lanes = (
+            np.zeros(fields["label_lanes"].shape),
+            np.zeros(fields["label_lane_mask"].shape, dtype=bool),
+            np.zeros(fields["label_lane_width"].shape),
+        )
+        clean = Control(0, t / 100.0, 0.0).as_array()
+        log.steps.append(_Step(obs, clean, t in perturbed, keys, world, lanes, np.zeros((40, 2))))
+    return log
+
+
+def test_episode_samples_skip_perturbed_windows_and_align_labels():
+    n = 80
+    log = _synthetic_log(n, perturbed={45})
+    arrays = episode_samples(log, 0, 9, sample_every=1)
+    steps = arrays["step"]
+    # windows [t, t+30] touching step 45 are dropped; the last 30 steps have no full future
+    expected = [t for t in range(n - FUTURE_STEPS) if not (t <= 45 <= t + FUTURE_STEPS)]
+    np.testing.assert_array_equal(steps, expected)
+    i = 0  # t = 0
+    np.testing.assert_allclose(arrays["traj"][i, :, 0], 2.0 * np.arange(5, 31, 5))
+    np.testing.assert_allclose(arrays["ctrl"][i, :, 1], np.arange(0, 20, 5) / 100.0, atol=1e-7)
+    np.testing.assert_allclose(arrays["ctrl_seq"][i, :, 1], np.arange(10) / 100.0, atol=1e-7)
+    # the agent's future is in the ego frame of t, masked once it has left
+    future = arrays["agent_future"][i, 0]
+    mask = arrays["agent_future_mask"][i, 0]
+    assert mask[:19].all() and not mask[19:].any()
+    np.testing.assert_allclose(future[:19, 0], 10.0 + 2.0 * np.arange(1, 20))
