@@ -7,7 +7,6 @@ import sys
 from collections.abc import Sequence
 
 PENDING = {
-    "train": "training of the learned decoders (the learned-decoders issue)",
     "ablate": "the paper's ablations (the planner issue)",
 }
 
@@ -134,6 +133,31 @@ def _collect(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train(args: argparse.Namespace) -> int:
+    from learned.train import TrainConfig, train
+
+    try:
+        config = TrainConfig(
+            steps=args.steps,
+            batch_size=args.batch_size,
+            traj_batch_size=min(args.traj_batch_size, args.batch_size),
+            lr=args.lr,
+            vocab_size=args.vocab_size,
+            d_model=args.d_model,
+            seed=args.seed,
+            threads=args.threads,
+            log_every=min(25, args.steps),
+            eval_every=min(250, args.steps),
+            checkpoint_every=min(250, args.steps),
+        )
+        out = train(args.data, args.out, config)
+    except ValueError as exc:
+        print(f"hydranext train: {exc}", file=sys.stderr)
+        return 2
+    print(f"checkpoint written to {out}")
+    return 0
+
+
 def _demo(args: argparse.Namespace) -> int:
     _pin_threads()
     from bench import trackers
@@ -203,6 +227,19 @@ def build_parser() -> argparse.ArgumentParser:
         help="allow evaluation-range seeds (held-out data for open-loop reports only)",
     )
     col.set_defaults(func=_collect)
+
+    tr = sub.add_parser("train", help="train pi_traj, pi_ctrl and pi_dp on a collection")
+    tr.add_argument("--data", default="data/train", help="collection directory (%(default)s)")
+    tr.add_argument("--out", default="runs/checkpoint", help="checkpoint directory (%(default)s)")
+    tr.add_argument("--steps", type=int, default=3000, help="optimiser steps (%(default)s)")
+    tr.add_argument("--batch-size", type=int, default=128)
+    tr.add_argument("--traj-batch-size", type=int, default=32, help="samples per step for pi_traj")
+    tr.add_argument("--lr", type=float, default=2e-4)
+    tr.add_argument("--vocab-size", type=int, default=1024)
+    tr.add_argument("--d-model", type=int, default=64)
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--threads", type=int, default=2, help="torch threads")
+    tr.set_defaults(func=_train)
 
     demo = sub.add_parser("demo", help="the main job on the shipped defaults")
     demo.add_argument("--json", metavar="PATH", help="also write the JSON results here")

@@ -28,12 +28,29 @@ def _expert() -> Policy:
     return ExpertPolicy()
 
 
+def _learned(kind: str) -> Callable[[], Policy]:
+    def build() -> Policy:
+        from learned import policies
+
+        classes = {
+            "traj+pid": policies.TrajectoryPIDPolicy,
+            "ctrl": policies.ControlDecoderPolicy,
+            "dp-rand": policies.DiffusionRandomPolicy,
+        }
+        return classes[kind]()
+
+    return build
+
+
 POLICIES: dict[str, Callable[[], Policy]] = {
     "idm": _idm,
     "lane-pid": _lane("pid"),
     "lane-lqr": _lane("lqr"),
     "lane-mpc": _lane("mpc-osqp"),
     "expert": _expert,
+    "traj+pid": _learned("traj+pid"),
+    "ctrl": _learned("ctrl"),
+    "dp-rand": _learned("dp-rand"),
 }
 
 POLICY_NAMES: tuple[str, ...] = tuple(POLICIES)

@@ -9,7 +9,7 @@ from hydranext.cli import main
 
 
 def test_pending_commands_say_so(capsys):
-    assert main(["train", "--epochs", "1"]) == 2
+    assert main(["ablate", "--epochs", "1"]) == 2
     assert "not yet available" in capsys.readouterr().err
 
 

@@ -21,13 +21,6 @@ def small_config() -> CollectConfig:
     return CollectConfig(scenarios=(SCENARIO,), seeds=(3, 4), shard_episodes=1, sample_every=3)
 
 
-@pytest.fixture(scope="module")
-def collection(tmp_path_factory):
-    out = tmp_path_factory.mktemp("collection")
-    manifest = collect(small_config(), out, workers=1, progress=False)
-    return out, manifest
-
-
 def test_collection_is_complete_and_valid(collection):
     out, manifest = collection
     assert manifest["complete"] and manifest["shards_total"] == 2

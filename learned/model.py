@@ -1,0 +1,96 @@
+"""The three learned branches on one shared scene encoder, and their joint configuration."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import torch
+from torch import nn
+
+from learned.encoder import EncodedScene, SceneEncoder, SceneEncoderConfig
+from learned.pi_ctrl import ControlDecoder, ControlDecoderConfig
+from learned.pi_dp import DiffusionPolicy, DiffusionPolicyConfig
+from learned.pi_traj import TrajectoryDecoder, TrajectoryDecoderConfig
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Sizes of every part of :class:`HydraModel`."""
+
+    encoder: SceneEncoderConfig = field(default_factory=SceneEncoderConfig)
+    traj: TrajectoryDecoderConfig = field(default_factory=TrajectoryDecoderConfig)
+    ctrl: ControlDecoderConfig = field(default_factory=ControlDecoderConfig)
+    dp: DiffusionPolicyConfig = field(default_factory=DiffusionPolicyConfig)
+
+    def __post_init__(self) -> None:
+        widths = {
+            "encoder": self.encoder.d_model,
+            "traj": self.traj.d_model,
+            "ctrl": self.ctrl.d_model,
+            "dp": self.dp.d_model,
+        }
+        if len(set(widths.values())) != 1:
+            raise ValueError(f"all parts must share one d_model, got {widths}")
+
+    def to_json(self) -> dict:
+        """Return a JSON-serialisable dict (what the checkpoint stores)."""
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, data: dict) -> ModelConfig:
+        """Inverse of :meth:`to_json`; raises ``ValueError`` on unknown or invalid keys."""
+        parts = {"encoder": SceneEncoderConfig, "traj": TrajectoryDecoderConfig}
+        parts.update({"ctrl": ControlDecoderConfig, "dp": DiffusionPolicyConfig})
+        unknown = sorted(set(data) - set(parts))
+        if unknown:
+            raise ValueError(f"unknown model config sections {unknown}")
+        built = {}
+        for name, kind in parts.items():
+            try:
+                built[name] = kind(**_tuples(data.get(name, {})))
+            except TypeError as exc:
+                raise ValueError(f"model config section {name!r}: {exc}") from exc
+        return cls(**built)
+
+    @classmethod
+    def sized(cls, d_model: int = 64, vocab_size: int = 1024) -> ModelConfig:
+        """Return the default configuration at width ``d_model`` with ``vocab_size`` anchors."""
+        return cls(
+            SceneEncoderConfig(d_model=d_model),
+            TrajectoryDecoderConfig(d_model=d_model, vocab_size=vocab_size),
+            ControlDecoderConfig(d_model=d_model),
+            DiffusionPolicyConfig(d_model=d_model),
+        )
+
+
+def _tuples(data: dict) -> dict:
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+
+
+class HydraModel(nn.Module):
+    """Scene encoder plus pi_traj, pi_ctrl and pi_dp.
+
+    Parameters
+    ----------
+    config : ModelConfig
+        Sizes.
+    anchors : Tensor, shape (V, 6, 2), optional
+        The trajectory vocabulary (zeros until a checkpoint is loaded otherwise).
+    """
+
+    def __init__(self, config: ModelConfig, anchors: torch.Tensor | None = None) -> None:
+        super().__init__()
+        self.config = config
+        self.encoder = SceneEncoder(config.encoder)
+        self.pi_traj = TrajectoryDecoder(config.traj, anchors)
+        self.pi_ctrl = ControlDecoder(config.ctrl)
+        self.pi_dp = DiffusionPolicy(config.dp)
+
+    def encode(self, batch: dict[str, torch.Tensor]) -> EncodedScene:
+        """Encode the model inputs of ``batch``."""
+        return self.encoder(batch)
+
+    def forward(self, batch: dict[str, torch.Tensor]) -> tuple[EncodedScene, dict, dict]:
+        """Return the encoding and the pi_traj and pi_ctrl outputs (pi_dp samples separately)."""
+        scene = self.encoder(batch)
+        return scene, self.pi_traj(*scene), self.pi_ctrl(*scene)

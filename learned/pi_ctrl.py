@@ -1,0 +1,210 @@
+"""pi_ctrl: the control decoder of Hydra-NeXt, classifying control tuples at 2 Hz.
+
+``steps`` learned control queries (plus the ego token) go through transformer decoder layers:
+self-attention among the queries, cross-attention to the environment tokens. Per step, three
+MLP heads give a brake logit, throttle-bin logits and steer-bin logits.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from learned.encoder import (
+    check_dropout,
+    check_heads,
+    check_positive_int,
+    check_scene,
+    check_shape,
+    keep_mask,
+    mlp,
+)
+from learned.schema import CTRL_STEPS
+
+DEFAULT_STEER_BINS = (-0.7, -0.5, -0.3, -0.2, -0.1, 0.0, 0.1, 0.2, 0.3, 0.5, 0.7)
+"""The release's steer bins made symmetric."""
+DEFAULT_THROTTLE_BINS = (0.0, 0.3, 0.5, 0.7, 1.0)
+
+
+def _check_bins(name: str, bins: Sequence[float], low: float, high: float) -> None:
+    if len(bins) < 2:
+        raise ValueError(f"{name} needs at least two bins, got {bins}")
+    if not all(isinstance(v, int | float) and math.isfinite(v) for v in bins):
+        raise ValueError(f"{name} must be finite numbers, got {bins}")
+    if any(b <= a for a, b in zip(bins[:-1], bins[1:], strict=True)):
+        raise ValueError(f"{name} must be strictly increasing, got {bins}")
+    if bins[0] < low or bins[-1] > high:
+        raise ValueError(f"{name} must lie in [{low}, {high}], got {bins}")
+
+
+@dataclass(frozen=True)
+class ControlDecoderConfig:
+    """Sizes and discretisation of :class:`ControlDecoder`.
+
+    Parameters
+    ----------
+    d_model : int
+        Width; equal to the encoder's.
+    heads : int
+    layers : int
+        Transformer decoder layers.
+    ffn_mult : int
+        Feed-forward width as a multiple of ``d_model``.
+    dropout : float
+    steps : int
+        Control queries, 0.5 s apart (the first applies now).
+    steer_bins : tuple of float
+        Steer bin values in [-1, 1], increasing.
+    throttle_bins : tuple of float
+        Throttle bin values in [0, 1], increasing.
+    brake_threshold : float
+        Brake when its probability exceeds this.
+    """
+
+    d_model: int = 64
+    heads: int = 4
+    layers: int = 2
+    ffn_mult: int = 2
+    dropout: float = 0.0
+    steps: int = CTRL_STEPS
+    steer_bins: tuple[float, ...] = DEFAULT_STEER_BINS
+    throttle_bins: tuple[float, ...] = DEFAULT_THROTTLE_BINS
+    brake_threshold: float = 0.6
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "steer_bins", tuple(self.steer_bins))
+        object.__setattr__(self, "throttle_bins", tuple(self.throttle_bins))
+        check_heads(self.d_model, self.heads)
+        for name in ("layers", "ffn_mult", "steps"):
+            check_positive_int(name, getattr(self, name))
+        check_dropout(self.dropout)
+        _check_bins("steer_bins", self.steer_bins, -1.0, 1.0)
+        _check_bins("throttle_bins", self.throttle_bins, 0.0, 1.0)
+        if not (isinstance(self.brake_threshold, int | float) and 0 < self.brake_threshold < 1):
+            raise ValueError(f"brake_threshold must lie in (0, 1), got {self.brake_threshold!r}")
+
+
+def control_targets(ctrl: Tensor, cfg: ControlDecoderConfig) -> dict[str, Tensor]:
+    """Classification targets of control tuples.
+
+    Parameters
+    ----------
+    ctrl : Tensor, shape (B, steps, 3)
+        (brake, throttle, steer) per step.
+    cfg : ControlDecoderConfig
+        The bins.
+
+    Returns
+    -------
+    dict of str to Tensor
+        ``brake`` (B, steps) float in {0, 1} (brake > 0.5); ``throttle_idx`` and ``steer_idx``
+        (B, steps) int64, the nearest bin.
+    """
+    check_shape("ctrl", ctrl, (None, cfg.steps, 3))
+    throttle_bins = torch.tensor(cfg.throttle_bins, dtype=ctrl.dtype, device=ctrl.device)
+    steer_bins = torch.tensor(cfg.steer_bins, dtype=ctrl.dtype, device=ctrl.device)
+    return {
+        "brake": (ctrl[..., 0] > 0.5).to(ctrl.dtype),
+        "throttle_idx": (ctrl[..., 1:2] - throttle_bins).abs().argmin(dim=-1),
+        "steer_idx": (ctrl[..., 2:3] - steer_bins).abs().argmin(dim=-1),
+    }
+
+
+class ControlDecoder(nn.Module):
+    """Predict discretised control tuples for ``steps`` future steps.
+
+    Parameters
+    ----------
+    cfg : ControlDecoderConfig, optional
+        Sizes (the defaults otherwise).
+    """
+
+    def __init__(self, cfg: ControlDecoderConfig | None = None) -> None:
+        super().__init__()
+        self.cfg = c = cfg if cfg is not None else ControlDecoderConfig()
+        d = c.d_model
+        self.queries = nn.Parameter(torch.randn(c.steps, d) * 0.02)
+        self.ego_proj = nn.Linear(d, d)
+        layer = nn.TransformerDecoderLayer(
+            d,
+            c.heads,
+            dim_feedforward=c.ffn_mult * d,
+            dropout=c.dropout,
+            activation="relu",
+            batch_first=True,
+            norm_first=True,
+        )
+        self.decoder = nn.TransformerDecoder(layer, c.layers, norm=nn.LayerNorm(d))
+        self.brake_head = mlp(d, d, 1)
+        self.throttle_head = mlp(d, d, len(c.throttle_bins))
+        self.steer_head = mlp(d, d, len(c.steer_bins))
+        self.register_buffer(
+            "throttle_values", torch.tensor(c.throttle_bins, dtype=torch.float32), persistent=False
+        )
+        self.register_buffer(
+            "steer_values", torch.tensor(c.steer_bins, dtype=torch.float32), persistent=False
+        )
+
+    def forward(self, tokens: Tensor, pad_mask: Tensor, ego_token: Tensor) -> dict[str, Tensor]:
+        """Control logits per step.
+
+        Parameters
+        ----------
+        tokens : Tensor, shape (B, T, d)
+        pad_mask : Tensor of bool, shape (B, T)
+            True marks padding.
+        ego_token : Tensor, shape (B, d)
+
+        Returns
+        -------
+        dict of str to Tensor
+            ``brake`` (B, steps) logits, ``throttle`` (B, steps, n_throttle_bins) logits,
+            ``steer`` (B, steps, n_steer_bins) logits.
+        """
+        check_scene(tokens, pad_mask, ego_token, self.cfg.d_model)
+        q = self.queries[None] + self.ego_proj(ego_token)[:, None]
+        h = self.decoder(q, tokens, memory_key_padding_mask=~keep_mask(pad_mask))
+        return {
+            "brake": self.brake_head(h)[..., 0],
+            "throttle": self.throttle_head(h),
+            "steer": self.steer_head(h),
+        }
+
+    def decode(self, outputs: Mapping[str, Tensor]) -> dict[str, Tensor]:
+        """Decode the most likely control tuple per step, with the class probabilities.
+
+        Parameters
+        ----------
+        outputs : mapping of str to Tensor
+            Output of :meth:`forward`.
+
+        Returns
+        -------
+        dict of str to Tensor
+            ``controls`` (B, steps, 3): brake = 1 if its probability > ``brake_threshold``,
+            throttle = value of the most likely bin (0 when braking), steer = value of the most
+            likely bin; ``brake_prob`` (B, steps); ``throttle_prob`` (B, steps, n_throttle);
+            ``steer_prob`` (B, steps, n_steer).
+        """
+        brake_prob = torch.sigmoid(outputs["brake"])
+        throttle_prob = outputs["throttle"].softmax(dim=-1)
+        steer_prob = outputs["steer"].softmax(dim=-1)
+        brake = brake_prob > self.cfg.brake_threshold
+        throttle = self.throttle_values[throttle_prob.argmax(dim=-1)]
+        throttle = torch.where(brake, torch.zeros_like(throttle), throttle)
+        steer = self.steer_values[steer_prob.argmax(dim=-1)]
+        controls = torch.stack([brake.to(throttle.dtype), throttle, steer], dim=-1)
+        return {
+            "controls": controls,
+            "brake_prob": brake_prob,
+            "throttle_prob": throttle_prob,
+            "steer_prob": steer_prob,
+        }
+
+    def targets(self, ctrl: Tensor) -> dict[str, Tensor]:
+        """Classification targets of expert controls (B, steps, 3); see :func:`control_targets`."""
+        return control_targets(ctrl, self.cfg)

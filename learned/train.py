@@ -1,0 +1,391 @@
+"""``hydranext train``: vocabulary, metric labels and the joint training of the three branches.
+
+The recipe: load a collection (hashes verified), build the k-means vocabulary over the expert
+trajectories, label every sample against every anchor, split the episodes into training and
+validation, fit the input normaliser, then minimise L_traj + L_ctrl + L_dp with AdamW and a
+cosine schedule, keeping an exponential moving average of the diffusion weights (the EMA copy
+is what the checkpoint ships). The vocabulary and labels are cached next to the output, and a
+training state is saved every ``checkpoint_every`` steps, so an interrupted run resumes.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from learned.checkpoint import check_state_matches, load_checkpoint, save_checkpoint
+from learned.collect import CODE_VERSION
+from learned.dataset import LABEL_KEYS, TrainingSet, episode_split
+from learned.labels import LabelConfig
+from learned.losses import LossWeights, control_loss, diffusion_loss, trajectory_loss
+from learned.model import HydraModel, ModelConfig
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """The training recipe.
+
+    Parameters
+    ----------
+    steps : int
+        Optimiser steps.
+    batch_size : int
+        Samples per step for the encoder, pi_ctrl and pi_dp.
+    traj_batch_size : int
+        Samples of each batch that also train pi_traj (its loss scores every anchor of the
+        vocabulary for every sample, which dominates the cost of a step on a CPU).
+    lr, weight_decay : float
+        AdamW settings.
+    warmup_steps : int
+        Linear warm-up before the cosine decay.
+    ema_decay : float
+        Decay of the moving average of the pi_dp weights.
+    vocab_size : int
+        Anchors of the k-means vocabulary.
+    d_model : int
+        Token width of every part.
+    val_fraction : float
+        Fraction of episodes held out for validation.
+    seed : int
+        Seeds the vocabulary, the split, the initialisation, the batches and the noise.
+    log_every, eval_every, checkpoint_every : int
+        Intervals in steps.
+    threads : int
+        torch intra-op threads.
+    losses : LossWeights
+        Loss weights.
+    """
+
+    steps: int = 3000
+    batch_size: int = 128
+    traj_batch_size: int = 32
+    lr: float = 2e-4
+    weight_decay: float = 0.01
+    warmup_steps: int = 100
+    ema_decay: float = 0.995
+    vocab_size: int = 1024
+    d_model: int = 64
+    val_fraction: float = 0.05
+    seed: int = 0
+    log_every: int = 25
+    eval_every: int = 250
+    checkpoint_every: int = 250
+    threads: int = 2
+    losses: LossWeights = field(default_factory=LossWeights)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.losses, dict):
+            object.__setattr__(self, "losses", LossWeights(**self.losses))
+        for name in (
+            "steps",
+            "batch_size",
+            "traj_batch_size",
+            "vocab_size",
+            "d_model",
+            "log_every",
+            "eval_every",
+            "checkpoint_every",
+            "threads",
+        ):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1):
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if self.traj_batch_size > self.batch_size:
+            raise ValueError(
+                f"traj_batch_size {self.traj_batch_size} exceeds batch_size {self.batch_size}"
+            )
+        if not (isinstance(self.warmup_steps, int) and self.warmup_steps >= 0):
+            raise ValueError(
+                f"warmup_steps must be a non-negative integer, got {self.warmup_steps}"
+            )
+        for name in ("lr", "weight_decay"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be finite and non-negative, got {value!r}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must lie in [0, 1), got {self.ema_decay}")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction must lie in [0, 1), got {self.val_fraction}")
+
+
+def lr_factor(step: int, warmup: int, total: int) -> float:
+    """Linear warm-up to 1, then cosine decay to 0 at ``total``."""
+    if step < warmup:
+        return (step + 1) / warmup
+    progress = (step - warmup) / max(1, total - warmup)
+    return 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+
+
+def _atomic_torch_save(obj, path: Path) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}-")
+    os.close(fd)
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def vocabulary_and_labels(
+    arrays: dict, config: TrainConfig, cache_dir: Path, data_hash: str, progress: bool = True
+) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Build (or load from the cache) the vocabulary and the per-anchor labels."""
+    import hashlib
+
+    from learned.labels import metric_labels
+    from learned.vocabulary import build_vocabulary
+
+    label_key = hashlib.sha256(json.dumps(asdict(LabelConfig()), sort_keys=True).encode())
+    key = f"{data_hash[:16]}-v{config.vocab_size}-s{config.seed}-l{label_key.hexdigest()[:8]}"
+    path = cache_dir / f"labels-{key}.npz"
+    if path.exists():
+        try:
+            with np.load(path) as data:
+                cached = {k: data[k] for k in data.files}
+            if cached["anchors"].shape == (config.vocab_size, 6, 2):
+                return cached["anchors"], {k: cached[k] for k in LABEL_KEYS}
+        except Exception:  # a corrupt cache is rebuilt
+            pass
+    start = time.perf_counter()
+    anchors = build_vocabulary(arrays["traj"], config.vocab_size, seed=config.seed)
+    if progress:
+        print(f"vocabulary: {config.vocab_size} anchors in {time.perf_counter() - start:.1f} s")
+    start = time.perf_counter()
+    labels = metric_labels(anchors, arrays, LabelConfig())
+    if progress:
+        rates = ", ".join(f"{k} {labels[k].mean():.2f}" for k in LABEL_KEYS)
+        took = time.perf_counter() - start
+        print(f"labels: {arrays['step'].shape[0]} samples in {took:.1f} s ({rates})")
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=cache_dir, suffix=".npz")
+    os.close(fd)
+    np.savez(tmp, anchors=anchors, **{k: labels[k].astype(np.float16) for k in LABEL_KEYS})
+    os.replace(tmp, path)
+    return anchors, labels
+
+
+def _losses(
+    model: HydraModel, batch: dict, weights: LossWeights, traj_count: int, generator
+) -> tuple[torch.Tensor, dict[str, float]]:
+    scene = model.encoder(batch)
+    nt = min(traj_count, batch["traj"].shape[0])
+    sub = type(scene)(scene.tokens[:nt], scene.pad_mask[:nt], scene.ego[:nt])
+    traj_out = model.pi_traj(*sub)
+    labels = {k: batch[k][:nt] for k in LABEL_KEYS} if LABEL_KEYS[0] in batch else None
+    anchors = model.pi_traj.anchors
+    lt, parts_t = trajectory_loss(traj_out, anchors, batch["traj"][:nt], labels, weights)
+    lc, parts_c = control_loss(model.pi_ctrl(*scene), batch["ctrl"], model.pi_ctrl.cfg, weights)
+    ld, parts_d = diffusion_loss(
+        model.pi_dp, scene.tokens, scene.pad_mask, scene.ego, batch["ctrl_seq"], generator, weights
+    )
+    parts = {**parts_t, **parts_c, **parts_d}
+    return lt + lc + ld, {k: float(v) for k, v in parts.items()}
+
+
+@torch.no_grad()
+def validate(model: HydraModel, data: TrainingSet, config: TrainConfig, seed: int) -> dict:
+    """Return the mean validation losses over ``data`` (every sample, fixed diffusion noise)."""
+    model.eval()
+    generator = torch.Generator().manual_seed(seed)
+    sums: dict[str, float] = {}
+    n = len(data)
+    for start in range(0, n, config.batch_size):
+        index = torch.arange(start, min(n, start + config.batch_size))
+        total, parts = _losses(model, data.batch(index), config.losses, len(index), generator)
+        parts["total"] = float(total)
+        for k, v in parts.items():
+            sums[k] = sums.get(k, 0.0) + v * len(index)
+    model.train()
+    return {k: v / n for k, v in sums.items()}
+
+
+def train(
+    data_dir: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    config: TrainConfig | None = None,
+    progress: bool = True,
+) -> Path:
+    """Train the three branches on a collection and write a checkpoint.
+
+    Parameters
+    ----------
+    data_dir : path
+        A complete collection (``hydranext collect``).
+    out_dir : path
+        The checkpoint directory; ``train_state.pt``, ``log.csv`` and the label cache live in
+        ``<out_dir>/work`` (resumed from when present and the config matches).
+    config : TrainConfig, optional
+        The recipe (defaults otherwise).
+    progress : bool
+        Show a progress bar and summaries.
+
+    Returns
+    -------
+    pathlib.Path
+        The checkpoint directory.
+    """
+    from learned.collect import load_collection
+
+    cfg = config if config is not None else TrainConfig()
+    torch.set_num_threads(cfg.threads)
+    out = Path(out_dir)
+    work = out / "work"
+    work.mkdir(parents=True, exist_ok=True)
+    arrays, manifest = load_collection(data_dir)
+    anchors, labels = vocabulary_and_labels(arrays, cfg, work, manifest["content_hash"], progress)
+    train_idx, val_idx = episode_split(arrays, cfg.val_fraction, cfg.seed)
+    train_set = TrainingSet(arrays, labels, train_idx)
+    val_set = TrainingSet(arrays, labels, val_idx) if val_idx.size else None
+
+    torch.manual_seed(cfg.seed)
+    model_cfg = ModelConfig.sized(cfg.d_model, cfg.vocab_size)
+    model = HydraModel(model_cfg, torch.from_numpy(anchors))
+    model.encoder.normalizer.fit({k: arrays[k][train_idx] for k in arrays})
+    del arrays
+    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    schedule = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda s: lr_factor(s, cfg.warmup_steps, cfg.steps)
+    )
+    ema = torch.optim.swa_utils.AveragedModel(
+        model.pi_dp, multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(cfg.ema_decay)
+    )
+    generator = torch.Generator().manual_seed(cfg.seed)
+    step = 0
+    state_path = work / "train_state.pt"
+    run_key = {"train": _json_config(cfg), "data": manifest["content_hash"]}
+    if state_path.exists():
+        state = torch.load(state_path, weights_only=False)
+        if state.get("run_key") == run_key:
+            model.load_state_dict(state["model"])
+            ema.load_state_dict(state["ema"])
+            optimizer.load_state_dict(state["optimizer"])
+            schedule.load_state_dict(state["schedule"])
+            generator.set_state(state["generator"])
+            step = int(state["step"])
+            if progress:
+                print(f"resuming from step {step}")
+    log_path = work / "log.csv"
+    batches = train_set.batches(cfg.batch_size, generator)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=cfg.steps, initial=step, desc="train", unit="step")
+    writer = _log_writer(log_path, fresh=step == 0)
+    val_metrics: dict = {}
+    model.train()
+    try:
+        while step < cfg.steps:
+            batch = next(batches)
+            loss, parts = _losses(model, batch, cfg.losses, cfg.traj_batch_size, generator)
+            if not math.isfinite(float(loss.detach())):
+                raise FloatingPointError(f"loss became {float(loss)} at step {step}: {parts}")
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            optimizer.step()
+            schedule.step()
+            ema.update_parameters(model.pi_dp)
+            step += 1
+            if step % cfg.log_every == 0 or step == cfg.steps:
+                row = {"step": step, "split": "train", "lr": schedule.get_last_lr()[0]}
+                writer(row | {"total": float(loss.detach())} | parts)
+                if bar is not None:
+                    bar.set_postfix(loss=f"{float(loss.detach()):.3f}")
+            if val_set is not None and (step % cfg.eval_every == 0 or step == cfg.steps):
+                val_metrics = validate(model, val_set, cfg, cfg.seed + 1)
+                writer(
+                    {"step": step, "split": "val", "lr": schedule.get_last_lr()[0]} | val_metrics
+                )
+            if step % cfg.checkpoint_every == 0 and step < cfg.steps:
+                _atomic_torch_save(
+                    {
+                        "run_key": run_key,
+                        "step": step,
+                        "model": model.state_dict(),
+                        "ema": ema.state_dict(),
+                        "optimizer": optimizer.state_dict(),
+                        "schedule": schedule.state_dict(),
+                        "generator": generator.get_state(),
+                    },
+                    state_path,
+                )
+            if bar is not None:
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    model.pi_dp.load_state_dict(ema.module.state_dict())
+    record = {
+        "code_version": CODE_VERSION,
+        "model": model_cfg.to_json(),
+        "train": _json_config(cfg),
+        "label_config": asdict(LabelConfig()),
+        "vocab_size": cfg.vocab_size,
+        "data": {
+            "content_hash": manifest["content_hash"],
+            "samples": manifest["samples"],
+            "train_samples": int(train_idx.size),
+            "val_samples": int(val_idx.size),
+            "scenarios": manifest["config"]["scenarios"],
+            "seeds": [min(manifest["config"]["seeds"]), max(manifest["config"]["seeds"])],
+        },
+        "validation": val_metrics,
+        "parameters": int(sum(p.numel() for p in model.parameters())),
+    }
+    save_checkpoint(out, model.state_dict(), record)
+    return out
+
+
+def _json_config(cfg: TrainConfig) -> dict:
+    return json.loads(json.dumps(asdict(cfg)))
+
+
+def _log_writer(path: Path, fresh: bool):
+    columns: list[str] = []
+    if fresh and path.exists():
+        path.unlink()
+
+    def write(row: dict) -> None:
+        nonlocal columns
+        exists = path.exists()
+        if not columns:
+            columns = [
+                "step", "split", "lr", "total", "imi", "col", "lane", "progress",
+                "brake", "throttle", "steer", "dp",
+            ]  # fmt: skip
+        with open(path, "a", newline="") as handle:
+            out = csv.DictWriter(handle, fieldnames=columns, extrasaction="ignore")
+            if not exists:
+                out.writeheader()
+            out.writerow(row)
+
+    return write
+
+
+def load_model(directory: str | os.PathLike) -> tuple[HydraModel, dict]:
+    """Load a checkpoint into a :class:`HydraModel` (in eval mode).
+
+    Raises
+    ------
+    ValueError
+        If the checkpoint is corrupt, of another format, or does not fit its own config.
+    """
+    state, record = load_checkpoint(directory)
+    model_cfg = ModelConfig.from_json(record["model"])
+    model = HydraModel(model_cfg)
+    check_state_matches(model, state, str(directory))
+    model.load_state_dict(state)
+    model.eval()
+    return model, record

@@ -1,0 +1,195 @@
+"""Training, checkpoints and the learned policies, end to end on a tiny collection."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import learned.train as train_mod
+from learned.checkpoint import WEIGHTS_NAME, load_checkpoint
+from learned.collect import load_collection
+from learned.dataset import LABEL_KEYS, TrainingSet
+from learned.policies import (
+    ControlDecoderPolicy,
+    DiffusionRandomPolicy,
+    TrajectoryPIDPolicy,
+    load_cached_model,
+)
+from learned.train import TrainConfig, load_model, train
+from sim.runner import run_episode
+
+
+def tiny_config(**overrides) -> TrainConfig:
+    base = dict(
+        steps=6,
+        batch_size=16,
+        traj_batch_size=8,
+        vocab_size=16,
+        d_model=32,
+        threads=1,
+        log_every=2,
+        eval_every=3,
+        checkpoint_every=3,
+        warmup_steps=1,
+    )
+    return TrainConfig(**{**base, **overrides})
+
+
+@pytest.fixture(scope="module")
+def checkpoint(collection, tmp_path_factory):
+    data_dir, _ = collection
+    out = tmp_path_factory.mktemp("ckpt")
+    return train(data_dir, out, tiny_config(), progress=False)
+
+
+def test_checkpoint_holds_config_weights_and_provenance(checkpoint, collection):
+    _, manifest = collection
+    state, record = load_checkpoint(checkpoint)
+    assert record["data"]["content_hash"] == manifest["content_hash"]
+    assert record["vocab_size"] == 16 and record["model"]["encoder"]["d_model"] == 32
+    assert state["pi_traj.anchors"].shape == (16, 6, 2)
+    assert any(k.startswith("encoder.normalizer.") for k in state)
+    model, _ = load_model(checkpoint)
+    assert not model.training
+    log = (checkpoint / "work" / "log.csv").read_text().splitlines()
+    assert log[0].startswith("step,split,lr,total") and any(",val," in row for row in log)
+
+
+def test_same_seed_same_weights(collection, tmp_path, checkpoint):
+    data_dir, _ = collection
+    again = train(data_dir, tmp_path / "again", tiny_config(), progress=False)
+    a, _ = load_checkpoint(checkpoint)
+    b, _ = load_checkpoint(again)
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=key)
+    other = train(data_dir, tmp_path / "other", tiny_config(seed=1), progress=False)
+    c, _ = load_checkpoint(other)
+    assert any(not torch.equal(a[k], c[k]) for k in a if k.startswith("pi_ctrl."))
+
+
+def test_joint_loss_decreases_on_a_fixed_batch(collection):
+    data_dir, _ = collection
+    torch.set_num_threads(1)
+    arrays, _ = load_collection(data_dir)
+    from learned.labels import metric_labels
+    from learned.model import HydraModel, ModelConfig
+    from learned.vocabulary import build_vocabulary
+
+    anchors = build_vocabulary(arrays["traj"], 16, seed=0)
+    labels = metric_labels(anchors, arrays)
+    data = TrainingSet(arrays, labels)
+    batch = data.batch(torch.arange(min(32, len(data))))
+    torch.manual_seed(0)
+    model = HydraModel(ModelConfig.sized(32, 16), torch.from_numpy(anchors))
+    model.encoder.normalizer.fit(arrays)
+    opt = torch.optim.AdamW(model.parameters(), lr=2e-3)
+    weights = TrainConfig().losses
+
+    def loss() -> torch.Tensor:
+        total, _ = train_mod._losses(model, batch, weights, 32, torch.Generator().manual_seed(5))
+        return total
+
+    with torch.no_grad():
+        before = float(loss())
+    for _ in range(40):
+        opt.zero_grad()
+        loss().backward()
+        opt.step()
+    with torch.no_grad():
+        after = float(loss())
+    assert after < 0.7 * before
+
+
+def test_interrupted_training_resumes(collection, tmp_path, monkeypatch):
+    data_dir, _ = collection
+    real = train_mod._losses
+    out = tmp_path / "resume"
+
+    def flaky(*args, **kwargs):
+        if (out / "work" / "train_state.pt").exists():  # the first step after the save
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(train_mod, "_losses", flaky)
+    with pytest.raises(KeyboardInterrupt):
+        train(data_dir, out, tiny_config(), progress=False)
+    state = torch.load(out / "work" / "train_state.pt", weights_only=False)
+    assert state["step"] == 3
+    monkeypatch.setattr(train_mod, "_losses", real)
+    train(data_dir, out, tiny_config(), progress=True)
+    _, record = load_checkpoint(out)
+    assert record["train"]["steps"] == 6
+
+
+def test_corrupt_or_mismatched_checkpoint_is_refused(checkpoint, tmp_path):
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(checkpoint, bad)
+    weights = bad / WEIGHTS_NAME
+    raw = bytearray(weights.read_bytes())
+    raw[-10] ^= 0xFF
+    weights.write_bytes(bytes(raw))
+    with pytest.raises(ValueError, match="SHA-256"):
+        load_checkpoint(bad)
+    shutil.copy(checkpoint / WEIGHTS_NAME, weights)
+    config = json.loads((bad / "config.json").read_text())
+    config["model"]["encoder"]["d_model"] = 48
+    config["model"]["traj"]["d_model"] = 48
+    config["model"]["ctrl"]["d_model"] = 48
+    config["model"]["dp"]["d_model"] = 48
+    (bad / "config.json").write_text(json.dumps(config))
+    with pytest.raises(ValueError, match="does not fit"):
+        load_model(bad)
+    with pytest.raises(ValueError, match="not a checkpoint"):
+        load_model(tmp_path / "nowhere")
+    with pytest.raises(ValueError, match="no checkpoint"):
+        load_cached_model(tmp_path / "nowhere")
+
+
+def test_train_config_validation():
+    with pytest.raises(ValueError, match="traj_batch_size"):
+        TrainConfig(batch_size=8, traj_batch_size=16)
+    with pytest.raises(ValueError, match="steps"):
+        TrainConfig(steps=0)
+    with pytest.raises(ValueError, match="ema_decay"):
+        TrainConfig(ema_decay=1.0)
+
+
+@pytest.mark.parametrize("kind", [TrajectoryPIDPolicy, ControlDecoderPolicy, DiffusionRandomPolicy])
+def test_learned_policies_drive_in_closed_loop(kind, checkpoint):
+    torch.set_num_threads(1)
+    policy = kind(checkpoint)
+    result = run_episode(policy, "hydranext/signs-yield-v0", 100_000)
+    controls = result.trace.controls
+    assert controls.shape[0] >= 5 and np.isfinite(controls).all()
+    assert set(np.unique(controls[:, 0])) <= {0.0, 1.0}
+    assert not any("fallback" in e for e in result.trace.events)
+
+
+def test_dp_rand_is_seeded(checkpoint):
+    from planner.policy import EpisodeContext
+    from sim.observation import ObservationBuilder
+    from sim.scenarios import make_env
+
+    env = make_env("hydranext/signs-yield-v0")
+    env.reset(seed=100_001)
+    core = env.unwrapped
+    obs = ObservationBuilder().build(core.road, core.ego, core.route)
+    outs = []
+    for _ in range(2):
+        policy = DiffusionRandomPolicy(checkpoint)
+        policy.reset(EpisodeContext("x", core.route, 0.1, 7, env=core))
+        outs.append(policy.proposals(obs))
+    env.close()
+    np.testing.assert_array_equal(outs[0], outs[1])
+
+
+def test_labels_cached_per_data_and_vocabulary(checkpoint):
+    cached = list((checkpoint / "work").glob("labels-*.npz"))
+    assert len(cached) == 1
+    with np.load(cached[0]) as data:
+        assert set(LABEL_KEYS) <= set(data.files) and data["anchors"].shape == (16, 6, 2)
