@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 PENDING = {
     "ablate": "the paper's ablations (the planner issue)",
@@ -158,6 +159,30 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _openloop(args: argparse.Namespace) -> int:
+    _pin_threads()
+    import json
+
+    from learned.collect import load_collection
+    from learned.openloop import format_report, openloop_report
+    from learned.policies import checkpoint_path
+    from learned.train import load_model
+
+    try:
+        model, record = load_model(checkpoint_path(args.checkpoint))
+        arrays, _ = load_collection(args.data)
+    except ValueError as exc:
+        print(f"hydranext openloop: {exc}", file=sys.stderr)
+        return 2
+    report = openloop_report(model, arrays)
+    print(format_report(report))
+    if args.json:
+        from sim.evaluate import atomic_write_text
+
+        atomic_write_text(Path(args.json), json.dumps(report, indent=2) + "\n")
+    return 0
+
+
 def _demo(args: argparse.Namespace) -> int:
     _pin_threads()
     from bench import trackers
@@ -240,6 +265,12 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--threads", type=int, default=2, help="torch threads")
     tr.set_defaults(func=_train)
+
+    ol = sub.add_parser("openloop", help="open-loop report of a checkpoint on held-out samples")
+    ol.add_argument("--checkpoint", default=None, help="checkpoint directory (default: shipped)")
+    ol.add_argument("--data", default="data/eval", help="held-out collection (%(default)s)")
+    ol.add_argument("--json", metavar="PATH", help="also write the JSON report here")
+    ol.set_defaults(func=_openloop)
 
     demo = sub.add_parser("demo", help="the main job on the shipped defaults")
     demo.add_argument("--json", metavar="PATH", help="also write the JSON results here")

@@ -473,7 +473,7 @@ def _lane_keeping(anc: _Anchors, ch: dict[str, torch.Tensor], cfg: LabelConfig) 
     sc = lanes.shape[0]
     dev = lanes.device
     n_pts, n_groups = anc.n_pts, anc.n_groups
-    fail = torch.zeros(sc, anc.v, dtype=torch.bool, device=dev)
+    off_road = torch.zeros(sc, anc.v, dtype=torch.bool, device=dev)  # no lane near at all
     a, b = lanes[:, :, :-1], lanes[:, :, 1:]
     ax, ay = a[..., 0].reshape(sc, -1), a[..., 1].reshape(sc, -1)
     bx, by = b[..., 0].reshape(sc, -1), b[..., 1].reshape(sc, -1)
@@ -481,7 +481,7 @@ def _lane_keeping(anc: _Anchors, ch: dict[str, torch.Tensor], cfg: LabelConfig) 
     wb = width[:, :, 1:].reshape(sc, -1)
     keep = (mask[:, :, :-1] & mask[:, :, 1:]).reshape(sc, -1)  # (Sc, G0)
     if not bool(keep.any()):
-        return fail
+        return off_road
     reach = float(torch.maximum(wa, wb)[keep].max()) * 0.5 + cfg.lane_margin
     # segments out of reach of every waypoint play no part
     pad = reach + float(anc.group_reach.max()) + _EPS
@@ -493,7 +493,7 @@ def _lane_keeping(anc: _Anchors, ch: dict[str, torch.Tensor], cfg: LabelConfig) 
     )
     g = int(keep.sum(1).max())
     if g == 0:
-        return fail
+        return off_road
     # compact: the kept segments first (stable), the first g of them
     order = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)[:, :g]
     keep = torch.gather(keep, 1, order)
@@ -514,7 +514,7 @@ def _lane_keeping(anc: _Anchors, ch: dict[str, torch.Tensor], cfg: LabelConfig) 
     limit = torch.minimum(dmin + 2 * cr, reach + cr).add_(2 * TIE_TOLERANCE + _EPS).square_()
     kk = int((d2 <= limit[..., None]).sum(2).max())
     if kk == 0:
-        return fail
+        return off_road
     vals, idx = torch.topk(d2, kk, dim=2, largest=False, sorted=False)  # (Sc, C, kk)
     del d2
     cand = vals <= limit[..., None]

@@ -193,3 +193,22 @@ def test_labels_cached_per_data_and_vocabulary(checkpoint):
     assert len(cached) == 1
     with np.load(cached[0]) as data:
         assert set(LABEL_KEYS) <= set(data.files) and data["anchors"].shape == (16, 6, 2)
+
+
+def test_openloop_report(checkpoint, collection):
+    from learned.openloop import format_report, openloop_report, rollout_controls
+
+    data_dir, _ = collection
+    arrays, _ = load_collection(data_dir)
+    model, _ = load_model(checkpoint)
+    report = openloop_report(model, arrays, batch_size=7)
+    assert report["samples"] == arrays["step"].shape[0]
+    for key in ("traj_l2_1s", "traj_l2_3s", "dp_min_l2", "dp_spread"):
+        assert np.isfinite(report[key]) and report[key] >= 0
+    for key in ("ctrl_acc_brake", "ctrl_acc_throttle", "ctrl_acc_steer"):
+        assert 0.0 <= report[key] <= 1.0
+    assert "pi_dp min-over-N" in format_report(report)
+    # the expert's own 10 Hz controls, rolled out, reproduce its realised future closely
+    states = rollout_controls(arrays["ctrl_seq"][:, None].astype(float), arrays["ego"][:, 0])
+    err = np.linalg.norm(states[:, 0, 1:, :2] - arrays["ego_future"][:, :10, :2], axis=-1)
+    assert np.median(err[:, -1]) < 0.05
