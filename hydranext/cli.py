@@ -82,6 +82,12 @@ def _eval(args: argparse.Namespace) -> int:
     if args.video < 0:
         print(f"--video must be at least 0, got {args.video}", file=sys.stderr)
         return 2
+    if args.checkpoint:
+        import os
+
+        from learned.policies import CHECKPOINT_ENV
+
+        os.environ[CHECKPOINT_ENV] = str(Path(args.checkpoint).resolve())  # workers inherit it
     results = evaluate(
         policies,
         scenarios,
@@ -235,6 +241,11 @@ def build_parser() -> argparse.ArgumentParser:
         default=0,
         metavar="N",
         help="save videos of the first N episodes per policy and scenario",
+    )
+    ev.add_argument(
+        "--checkpoint",
+        default=None,
+        help="checkpoint of the learned policies (default: $HYDRANEXT_CHECKPOINT or the shipped)",
     )
     ev.set_defaults(func=_eval)
 

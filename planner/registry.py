@@ -56,6 +56,29 @@ POLICIES: dict[str, Callable[[], Policy]] = {
 POLICY_NAMES: tuple[str, ...] = tuple(POLICIES)
 
 
+LEARNED_POLICIES: frozenset[str] = frozenset({"traj+pid", "ctrl", "dp-rand"})
+"""Policies that load the checkpoint (``learned.policies.checkpoint_path``)."""
+
+
+def policy_version(name: str) -> str:
+    """Return what ``name``'s behaviour depends on beyond its code: the checkpoint's hash.
+
+    Empty for rule-based policies and when no checkpoint exists yet (building the policy then
+    fails with the message that says how to train one).
+    """
+    if name not in LEARNED_POLICIES:
+        return ""
+    import json
+
+    from learned.policies import checkpoint_path
+
+    config = checkpoint_path() / "config.json"
+    try:
+        return str(json.loads(config.read_text()).get("weights_sha256", ""))
+    except (OSError, ValueError):
+        return ""
+
+
 def make_policy(name: str) -> Policy:
     """Build the policy registered under ``name``.
 

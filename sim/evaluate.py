@@ -39,6 +39,9 @@ class Job:
     scenario_id: str
     seed: int
     video: bool = False
+    version: str = ""
+    """What the policy's behaviour depends on beyond its name (a checkpoint hash); a cached
+    episode of another version is recomputed."""
 
     @property
     def key(self) -> str:
@@ -68,7 +71,7 @@ def _dumps(data) -> str:
 
 
 RECORD_KEYS: frozenset[str] = frozenset(
-    {*EpisodeMetrics.__dataclass_fields__, "planning_ms", "events"}
+    {*EpisodeMetrics.__dataclass_fields__, "planning_ms", "events", "policy_version"}
 )
 """The keys of an episode record (and of its cache file)."""
 
@@ -100,6 +103,8 @@ def load_cached_record(path: Path, job: Job) -> dict | None:
         job.scenario_id,
         job.seed,
     ):
+        return None
+    if record.get("policy_version", "") != job.version:
         return None
     return record
 
@@ -142,6 +147,7 @@ def run_job(job: Job, out_dir: str | None) -> dict:
     record = result.metrics.to_dict()
     record["planning_ms"] = result.trace.planning_ms.tolist()
     record["events"] = result.trace.events
+    record["policy_version"] = job.version
     if cache is not None:
         arrays = result.trace.to_arrays()
         npz = cache.with_suffix(".npz")
@@ -281,11 +287,14 @@ def build_jobs(
         duplicated = sorted({item for item in items if items.count(item) > 1})
         if duplicated:
             raise ValueError(f"duplicated {what} {duplicated}: their episodes would count twice")
+    from planner.registry import policy_version
+
     jobs = []
     for policy in policies:
+        version = policy_version(policy)
         for scenario in scenarios:
             for k, seed in enumerate(chosen):
-                jobs.append(Job(policy, scenario, int(seed), video=k < videos))
+                jobs.append(Job(policy, scenario, int(seed), video=k < videos, version=version))
     return jobs
 
 

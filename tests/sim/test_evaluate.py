@@ -88,7 +88,7 @@ def test_episodes_json_has_no_wall_clock_fields(baseline):
     episodes = json.loads((baseline / "episodes.json").read_text())
     assert len(episodes) == N_EPISODES
     for episode in episodes:
-        assert set(episode) == set(EpisodeMetrics.__dataclass_fields__) | {"events"}
+        assert set(episode) == set(EpisodeMetrics.__dataclass_fields__) | {"events", "policy_version"}
     assert [(e["policy"], e["scenario_id"], e["seed"]) for e in episodes] == [
         (p, s, seed) for p in POLICIES for s in SCENARIOS for seed in SEEDS
     ]
@@ -299,3 +299,14 @@ def test_scenario_namespace_is_optional_and_shares_the_cache(resumable, monkeypa
     assert results["config"]["scenarios"] == ["hydranext/brake-lead-v0"]
     (episode,) = json.loads((resumable / "episodes.json").read_text())
     assert episode["scenario_id"] == "hydranext/brake-lead-v0"
+
+
+def test_cache_of_another_policy_version_is_recomputed(tmp_path):
+    from sim.evaluate import Job, load_cached_record
+
+    record = {key: 0 for key in RECORD_KEYS}
+    record.update(policy="ctrl", scenario_id="s", seed=1, policy_version="abc")
+    path = tmp_path / "r.json"
+    path.write_text(json.dumps(record))
+    assert load_cached_record(path, Job("ctrl", "s", 1, version="abc")) is not None
+    assert load_cached_record(path, Job("ctrl", "s", 1, version="def")) is None
