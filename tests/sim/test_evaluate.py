@@ -88,7 +88,8 @@ def test_episodes_json_has_no_wall_clock_fields(baseline):
     episodes = json.loads((baseline / "episodes.json").read_text())
     assert len(episodes) == N_EPISODES
     for episode in episodes:
-        assert set(episode) == set(EpisodeMetrics.__dataclass_fields__) | {"events", "policy_version"}
+        expected = set(EpisodeMetrics.__dataclass_fields__) | {"events", "policy_version"}
+        assert set(episode) == expected
     assert [(e["policy"], e["scenario_id"], e["seed"]) for e in episodes] == [
         (p, s, seed) for p in POLICIES for s in SCENARIOS for seed in SEEDS
     ]
