@@ -31,15 +31,40 @@ def _expert() -> Policy:
 def _learned(kind: str) -> Callable[[], Policy]:
     def build() -> Policy:
         from learned import policies
+        from planner import hydranext, mpc_projection
 
-        classes = {
+        builders: dict[str, Callable[[], Policy]] = {
             "traj+pid": policies.TrajectoryPIDPolicy,
             "ctrl": policies.ControlDecoderPolicy,
             "dp-rand": policies.DiffusionRandomPolicy,
+            "dp-traj": hydranext.DiffusionTrajectoryPolicy,
+            "traj+ctrl": hydranext.TrajectoryControlPolicy,
+            "traj+lqr": lambda: hydranext.TrajectoryTrackerPolicy("lqr"),
+            "traj+mpc": lambda: hydranext.TrajectoryTrackerPolicy("mpc-osqp"),
+            "mpc-projection": lambda: mpc_projection.MPCProjectionPolicy("mpc-osqp"),
+            "mpc-projection-matched": lambda: mpc_projection.MPCProjectionPolicy(
+                "mpc-osqp", target="matched"
+            ),
+            "hydranext": hydranext.HydraNeXtPolicy,
         }
-        return classes[kind]()
+        return builders[kind]()
 
     return build
+
+
+LEARNED_POLICIES: tuple[str, ...] = (
+    "traj+pid",
+    "traj+lqr",
+    "traj+mpc",
+    "ctrl",
+    "dp-rand",
+    "dp-traj",
+    "traj+ctrl",
+    "mpc-projection",
+    "mpc-projection-matched",
+    "hydranext",
+)
+"""Policies that load the checkpoint (``learned.policies.checkpoint_path``)."""
 
 
 POLICIES: dict[str, Callable[[], Policy]] = {
@@ -48,16 +73,10 @@ POLICIES: dict[str, Callable[[], Policy]] = {
     "lane-lqr": _lane("lqr"),
     "lane-mpc": _lane("mpc-osqp"),
     "expert": _expert,
-    "traj+pid": _learned("traj+pid"),
-    "ctrl": _learned("ctrl"),
-    "dp-rand": _learned("dp-rand"),
+    **{name: _learned(name) for name in LEARNED_POLICIES},
 }
 
 POLICY_NAMES: tuple[str, ...] = tuple(POLICIES)
-
-
-LEARNED_POLICIES: frozenset[str] = frozenset({"traj+pid", "ctrl", "dp-rand"})
-"""Policies that load the checkpoint (``learned.policies.checkpoint_path``)."""
 
 
 def policy_version(name: str) -> str:

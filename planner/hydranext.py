@@ -1,0 +1,446 @@
+"""The Hydra-NeXt planner on a checkpoint, and the policies that take it apart for comparison.
+
+One step of :class:`HydraNeXtPolicy` (``"hydranext"``), under ``torch.inference_mode``:
+
+1. one encoder pass over the observation;
+2. pi_traj selects T (6 ego-frame waypoints, 0.5 .. 3.0 s);
+3. pi_ctrl decodes C^1 .. C^4 (2 Hz);
+4. pi_dp samples N proposals (10 Hz), its noise drawn from a ``torch.Generator`` seeded from the
+   episode seed, so that the same seed gives the same controls;
+5. PID(T) with the TCP waypoint PID;
+6. :func:`planner.refinement.refine`: nearest-neighbour matching and the brake-vote ensemble.
+
+Only the branches the configured candidates use are run (``traj+ctrl`` does not sample pi_dp).
+
+Fallbacks (never raise mid-episode; ``info["fallback"]`` says what happened): a branch that
+raises or returns NaN or infinity is dropped (non-finite diffusion proposals are dropped one by
+one) and the remaining candidates are ensembled with :meth:`RefinementConfig.restricted`;
+if no configured candidate is left, or the refinement itself fails, PID(T); without a finite T,
+a safe brake (brake, wheels straight).
+
+:class:`TrajectoryTrackerPolicy` (``"traj+lqr"``, ``"traj+mpc"``) tracks T with a tracker from
+:mod:`controllers` instead.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from controllers.base import ReferenceTrajectory, Tracker
+from controllers.pid import PIDTracker
+from controllers.registry import make_tracker
+from dynamics import Control
+from dynamics.frames import ego_to_world
+from learned.model import HydraModel
+from learned.pi_dp import SAMPLERS, decode_actions
+from learned.policies import SAFE_CONTROL, LearnedPolicy, observation_batch
+from learned.schema import TRAJ_DT, TRAJ_STEPS
+from planner.policy import EpisodeContext, PolicyOutput
+from planner.refinement import RefinementConfig, RefinementResult, refine
+from sim.observation import Observation
+
+TRAJ_TIMES = TRAJ_DT * np.arange(1, TRAJ_STEPS + 1)
+"""Times [s] of pi_traj's waypoints."""
+
+
+@dataclass
+class StepRecord:
+    """What one planning step computed, kept as ``policy.last`` for plots and debugging.
+
+    Attributes
+    ----------
+    control : Control
+        The applied control.
+    refinement : RefinementResult or None
+        The matching and ensemble (None when a fallback skipped it).
+    trajectory : ndarray (6, 2) or None
+        T, ego frame.
+    ctrl_seq : ndarray (4, 3) or None
+        pi_ctrl's tuples.
+    proposals : ndarray (N, 10, 3) or None
+        pi_dp's finite proposals (decoded tuples).
+    pid_control : Control or None
+        PID(T).
+    timings_ms : dict of str to float
+        Wall time per stage: ``encoder``, ``pi_traj``, ``pi_ctrl``, ``pi_dp``, ``pid``,
+        ``refine`` (rollout + matching + ensemble).
+    fallbacks : list of str
+        What went wrong this step.
+    """
+
+    control: Control
+    refinement: RefinementResult | None = None
+    trajectory: np.ndarray | None = None
+    ctrl_seq: np.ndarray | None = None
+    proposals: np.ndarray | None = None
+    pid_control: Control | None = None
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    fallbacks: list[str] = field(default_factory=list)
+
+
+def all_finite(array: np.ndarray | None) -> bool:
+    """Return whether ``array`` is given and holds only finite values."""
+    return array is not None and bool(np.isfinite(array).all())
+
+
+class ModelPolicy(LearnedPolicy):
+    """A learned policy built from a checkpoint directory or from a model in memory."""
+
+    def __init__(
+        self, checkpoint: str | os.PathLike | None = None, model: HydraModel | None = None
+    ) -> None:
+        if model is None:
+            super().__init__(checkpoint)
+        else:
+            if not isinstance(model, HydraModel):
+                raise ValueError(f"model must be a HydraModel, got {type(model).__name__}")
+            self.model, self.record = model.eval(), {}
+
+    def _trajectory(self, scene) -> tuple[int, np.ndarray]:
+        index, traj = self.model.pi_traj.select(self.model.pi_traj(*scene))
+        return int(index[0]), traj[0].numpy().astype(float)
+
+    def _controls(self, scene) -> np.ndarray:
+        decoded = self.model.pi_ctrl.decode(self.model.pi_ctrl(*scene))
+        return decoded["controls"][0].numpy().astype(float)
+
+
+class ProposalSampling:
+    """pi_dp sampling with run-time overrides of N, the sampler and its number of steps.
+
+    The model (possibly shared through the checkpoint cache) is not changed: an overridden
+    sampler is a scheduler of this policy's own, rebuilt from the model's schedule with
+    :meth:`DiffusionPolicyConfig.make_scheduler`, and swapped in only for the call.
+    """
+
+    model: HydraModel
+
+    def _setup_sampler(
+        self, num_proposals: int | None, sampler: str | None, inference_steps: int | None
+    ) -> None:
+        base = self.model.pi_dp.cfg
+        if sampler is not None and sampler not in SAMPLERS:
+            raise ValueError(f"sampler must be one of {SAMPLERS}, got {sampler!r}")
+        overrides = {
+            "num_proposals": num_proposals,
+            "sampler": sampler,
+            "inference_steps": inference_steps,
+        }
+        overrides = {k: v for k, v in overrides.items() if v is not None}
+        self.dp_config = dataclasses.replace(base, **overrides)  # validates the values
+        if (self.dp_config.sampler, self.dp_config.inference_steps) == (
+            base.sampler,
+            base.inference_steps,
+        ):
+            self._scheduler = None
+        else:
+            self._scheduler = self.dp_config.make_scheduler(self.dp_config.sampler)
+            self._scheduler.set_timesteps(self.dp_config.inference_steps)
+        self.generator = torch.Generator().manual_seed(0)
+
+    def _seed(self, seed: int) -> None:
+        self.generator = torch.Generator().manual_seed(int(seed))
+
+    def _proposals(self, scene) -> np.ndarray:
+        """Return the N decoded proposals ``(N, horizon, 3)`` (may contain NaN)."""
+        dp = self.model.pi_dp
+        n = self.dp_config.num_proposals
+        if self._scheduler is None:
+            actions = dp.sample(*scene, num_proposals=n, generator=self.generator)
+        else:
+            saved = dp.cfg, dp.sampler
+            dp.cfg, dp.sampler = self.dp_config, self._scheduler
+            try:
+                actions = dp.sample(*scene, num_proposals=n, generator=self.generator)
+            finally:
+                dp.cfg, dp.sampler = saved
+        return decode_actions(actions)[0].numpy().astype(float)
+
+
+class HydraNeXtPolicy(ProposalSampling, ModelPolicy):
+    """The full system: pi_traj, pi_ctrl and pi_dp refined by matching and ensembling.
+
+    Parameters
+    ----------
+    checkpoint : path, optional
+        Checkpoint directory (see :func:`learned.policies.checkpoint_path`).
+    refinement : RefinementConfig, optional
+        Matching and ensemble settings (the class's default: all four candidates, tau = 2).
+    num_proposals : int, optional
+        N (the checkpoint's ``num_proposals`` otherwise).
+    sampler : {"ddim", "ddpm"}, optional
+        Diffusion sampler (the checkpoint's otherwise).
+    inference_steps : int, optional
+        Denoising steps (the checkpoint's otherwise).
+    model : HydraModel, optional
+        Use this model instead of loading a checkpoint (timing, tests).
+
+    Attributes
+    ----------
+    last : StepRecord or None
+        The last step's intermediate results.
+    """
+
+    name = "hydranext"
+
+    @classmethod
+    def default_refinement(cls) -> RefinementConfig:
+        """Refinement settings used when none are given."""
+        return RefinementConfig()
+
+    def __init__(
+        self,
+        checkpoint: str | os.PathLike | None = None,
+        refinement: RefinementConfig | None = None,
+        num_proposals: int | None = None,
+        sampler: str | None = None,
+        inference_steps: int | None = None,
+        model: HydraModel | None = None,
+    ) -> None:
+        super().__init__(checkpoint, model)
+        if refinement is None:
+            refinement = self.default_refinement()
+        if not isinstance(refinement, RefinementConfig):
+            raise ValueError(f"refinement must be a RefinementConfig, got {refinement!r}")
+        self.refinement = refinement
+        self._setup_sampler(num_proposals, sampler, inference_steps)
+        self.pid = PIDTracker()
+        self.last: StepRecord | None = None
+
+    def reset(self, context: EpisodeContext) -> None:
+        """Clear the PID windows and seed the sampler from the episode seed."""
+        self.pid.reset()
+        self._seed(context.seed)
+        self.last = None
+
+    # ------------------------------------------------------------------ branches
+    def _branch(self, name: str, fn, fallbacks: list[str], timings: dict, key: str):
+        start = time.perf_counter()
+        try:
+            value = fn()
+        except Exception as exc:  # noqa: BLE001 - a failing branch must not end the episode
+            fallbacks.append(f"{name} failed: {type(exc).__name__}: {exc}")
+            value = None
+        timings[key] = 1e3 * (time.perf_counter() - start)
+        return value
+
+    def act(self, observation: Observation, context: EpisodeContext) -> PolicyOutput:
+        """Run the branches, refine, and fall back as described in the module docstring."""
+        cfg = self.refinement
+        fallbacks: list[str] = []
+        timings: dict[str, float] = {}
+        speed = float(observation.ego_state[3])
+        if not np.isfinite(speed):
+            return self._finish(StepRecord(SAFE_CONTROL, fallbacks=["non-finite ego speed"]), {})
+        anchor = traj = ctrl = props = None
+        with torch.inference_mode():
+            scene = self._branch(
+                "encoder",
+                lambda: self.model.encoder(observation_batch(observation)),
+                fallbacks,
+                timings,
+                "encoder",
+            )
+            if scene is not None:
+                picked = self._branch(
+                    "pi_traj", lambda: self._trajectory(scene), fallbacks, timings, "pi_traj"
+                )
+                if picked is not None:
+                    anchor, traj = picked
+                if cfg.needs_ctrl:
+                    ctrl = self._branch(
+                        "pi_ctrl", lambda: self._controls(scene), fallbacks, timings, "pi_ctrl"
+                    )
+                if cfg.needs_proposals:
+                    props = self._branch(
+                        "pi_dp", lambda: self._proposals(scene), fallbacks, timings, "pi_dp"
+                    )
+        if traj is not None and not all_finite(traj):
+            fallbacks.append("pi_traj returned a non-finite trajectory")
+            traj = None
+        if ctrl is not None and not all_finite(ctrl):
+            fallbacks.append("pi_ctrl returned a non-finite control")
+            ctrl = None
+        if props is not None:
+            good = np.isfinite(props).all(axis=(1, 2))
+            if not good.all():
+                fallbacks.append(f"pi_dp returned {int((~good).sum())} non-finite proposals")
+                props = props[good] if good.any() else None
+
+        pid = None
+        if traj is not None:
+            pid = self._branch(
+                "PID(T)",
+                lambda: self.pid.control_from_waypoints(traj, speed),
+                fallbacks,
+                timings,
+                "pid",
+            )
+        record = StepRecord(SAFE_CONTROL, None, traj, ctrl, props, pid, timings, fallbacks)
+        info: dict = {"anchor": anchor}
+
+        available = set()
+        if pid is not None:
+            available.add("pid")
+        if ctrl is not None:
+            available.add("ctrl")
+        if props is not None and traj is not None:
+            available.add("dp_traj")
+        if props is not None and ctrl is not None:
+            available.add("dp_ctrl")
+        restricted = cfg.restricted(available)
+        if restricted is not None:
+            if restricted is not cfg:
+                dropped = [c for c in cfg.candidates if c not in restricted.candidates]
+                fallbacks.append(f"ensemble without {dropped} (tau {restricted.tau})")
+            start = time.perf_counter()
+            try:
+                result = refine(
+                    traj,
+                    ctrl if restricted.needs_ctrl else None,
+                    props if restricted.needs_proposals else None,
+                    pid if "pid" in restricted.candidates else None,
+                    speed,
+                    restricted,
+                )
+            except Exception as exc:  # noqa: BLE001
+                fallbacks.append(f"refinement failed: {type(exc).__name__}: {exc}")
+                result = None
+            timings["refine"] = 1e3 * (time.perf_counter() - start)
+            if result is not None:
+                record.refinement = result
+                record.control = result.control
+                info.update(result.to_info())
+                return self._finish(record, info)
+        if pid is not None:
+            fallbacks.append("using PID(T)")
+            record.control = pid
+        else:
+            fallbacks.append("safe brake")
+        return self._finish(record, info)
+
+    def _finish(self, record: StepRecord, info: dict) -> PolicyOutput:
+        if record.fallbacks:
+            info["fallback"] = "; ".join(record.fallbacks)
+        self.last = record
+        return PolicyOutput(record.control, info=info)
+
+
+class TrajectoryControlPolicy(HydraNeXtPolicy):
+    """The two-branch ensemble: PID(T) and C^1, braking when either brakes (tau = 1).
+
+    Same parameters as :class:`HydraNeXtPolicy`; pi_dp is not run.
+    """
+
+    name = "traj+ctrl"
+
+    @classmethod
+    def default_refinement(cls) -> RefinementConfig:
+        """Use PID(T) and C^1 with tau = 1."""
+        return RefinementConfig(tau=1, candidates=("pid", "ctrl"))
+
+
+class DiffusionTrajectoryPolicy(HydraNeXtPolicy):
+    """The first control of the proposal nearest to T, alone (the paper's matched pi_dp row).
+
+    Same parameters as :class:`HydraNeXtPolicy`; by default the tuple is applied unchanged (no
+    throttle clip, no turn cap) and pi_ctrl is not run.
+    """
+
+    name = "dp-traj"
+
+    @classmethod
+    def default_refinement(cls) -> RefinementConfig:
+        """Use the ``dp_traj`` candidate alone, unclipped."""
+        return RefinementConfig(
+            tau=1, candidates=("dp_traj",), throttle_clip=(0.0, 1.0), turn_throttle_cap=None
+        )
+
+
+TRACKER_POLICY_NAMES = {"lqr": "traj+lqr", "mpc-osqp": "traj+mpc"}
+
+
+def track_reference(
+    tracker: Tracker, state: np.ndarray, reference: ReferenceTrajectory, label: str
+) -> tuple[Control, dict]:
+    """Track ``reference`` from world ``state``; return the first control and its info.
+
+    The tracker's own fallback (e.g. an MPC's shifted plan or stop) is reported in
+    ``info["fallback"]``.
+    """
+    out = tracker.track(state, reference)
+    control = tracker.control_tuple(out, float(state[3]))
+    status = out.status
+    info = {
+        "tracker": label,
+        "status": status.status,
+        "solve_ms": round(1e3 * status.solve_time_s, 3),
+    }
+    if status.fallback is not None or not status.success:
+        info["fallback"] = f"{label}: {status.fallback or 'failed'} ({status.status})"
+    return control, info
+
+
+def trajectory_reference(traj: np.ndarray, state: np.ndarray) -> ReferenceTrajectory:
+    """Return T (ego frame, 0.5 s apart) as a world-frame reference from ``state``."""
+    world = ego_to_world(traj, state[:3])
+    return ReferenceTrajectory.from_waypoints(TRAJ_TIMES[: traj.shape[0]], world, start=state)
+
+
+class TrajectoryTrackerPolicy(ModelPolicy):
+    """pi_traj's T tracked by a named tracker from :mod:`controllers`.
+
+    T becomes a world-frame reference (waypoints 0.5 s apart from the current pose, the current
+    state at t = 0); the tracker's first control is applied as a tuple.
+
+    Parameters
+    ----------
+    tracker : str
+        A tracker name (``"lqr"`` -> policy ``"traj+lqr"``, ``"mpc-osqp"`` -> ``"traj+mpc"``;
+        any other registered name ``"traj+<name>"``).
+    checkpoint : path, optional
+    model : HydraModel, optional
+    **tracker_kwargs
+        Passed to :func:`controllers.registry.make_tracker`.
+    """
+
+    def __init__(
+        self,
+        tracker: str = "lqr",
+        checkpoint: str | os.PathLike | None = None,
+        model: HydraModel | None = None,
+        **tracker_kwargs,
+    ) -> None:
+        super().__init__(checkpoint, model)
+        self.tracker_name = tracker
+        self.tracker = make_tracker(tracker, **tracker_kwargs)
+        self.name = TRACKER_POLICY_NAMES.get(tracker, f"traj+{tracker}")
+
+    def reset(self, context: EpisodeContext) -> None:
+        """Forget the tracker's state."""
+        self.tracker.reset()
+
+    def act(self, observation: Observation, context: EpisodeContext) -> PolicyOutput:
+        """Track T; brake safely if pi_traj or the tracker fails."""
+        state = np.asarray(observation.ego_state, dtype=float)
+        try:
+            with torch.inference_mode():
+                scene = self.model.encoder(observation_batch(observation))
+                anchor, traj = self._trajectory(scene)
+        except Exception as exc:  # noqa: BLE001
+            return self._fallback(f"pi_traj failed: {type(exc).__name__}: {exc}")
+        if not all_finite(traj):
+            return self._fallback("pi_traj returned a non-finite trajectory")
+        try:
+            reference = trajectory_reference(traj, state)
+            control, info = track_reference(self.tracker, state, reference, self.tracker_name)
+        except Exception as exc:  # noqa: BLE001
+            return self._fallback(f"{self.tracker_name} failed: {type(exc).__name__}: {exc}")
+        info["anchor"] = anchor
+        return PolicyOutput(control, info=info)

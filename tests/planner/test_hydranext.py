@@ -1,0 +1,242 @@
+"""The Hydra-NeXt policies and the MPC projection baseline on a tiny trained checkpoint."""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import pytest
+import torch
+
+import sim.scenarios
+from controllers.mpc_common import SolveResult
+from learned.collect import CollectConfig, collect
+from learned.train import TrainConfig, train
+from planner.hydranext import (
+    DiffusionTrajectoryPolicy,
+    HydraNeXtPolicy,
+    TrajectoryControlPolicy,
+    TrajectoryTrackerPolicy,
+)
+from planner.mpc_projection import MPCProjectionPolicy
+from planner.policy import EpisodeContext
+from planner.refinement import RefinementConfig
+from sim.observation import ObservationBuilder
+from sim.runner import run_episode
+
+SCENARIO = "hydranext/signs-yield-v0"
+EPISODE_S = 2.0
+
+
+def tiny_config() -> TrainConfig:
+    return TrainConfig(
+        steps=4,
+        batch_size=16,
+        traj_batch_size=8,
+        vocab_size=16,
+        d_model=32,
+        threads=1,
+        log_every=2,
+        eval_every=2,
+        checkpoint_every=2,
+        warmup_steps=1,
+    )
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    torch.set_num_threads(1)
+    data = tmp_path_factory.mktemp("collection")
+    config = CollectConfig(scenarios=(SCENARIO,), seeds=(3,), shard_episodes=1, sample_every=3)
+    collect(config, data, workers=1, progress=False)
+    return train(data, tmp_path_factory.mktemp("ckpt"), tiny_config(), progress=False)
+
+
+@pytest.fixture
+def short_episodes(monkeypatch):
+    """Make run_episode's environments end after EPISODE_S seconds."""
+    monkeypatch.setattr(
+        sim.scenarios, "make_env", functools.partial(sim.scenarios.make_env, time_limit_s=EPISODE_S)
+    )
+
+
+@pytest.fixture(scope="module")
+def scene():
+    env = sim.scenarios.make_env(SCENARIO)
+    env.reset(seed=100_001)
+    core = env.unwrapped
+    observation = ObservationBuilder().build(core.road, core.ego, core.route)
+    context = EpisodeContext(SCENARIO, core.route, 0.1, 5, env=None)
+    env.close()
+    return observation, context
+
+
+BUILDERS = {
+    "hydranext": lambda ck: HydraNeXtPolicy(ck),
+    "traj+ctrl": lambda ck: TrajectoryControlPolicy(ck),
+    "dp-traj": lambda ck: DiffusionTrajectoryPolicy(ck),
+    "traj+lqr": lambda ck: TrajectoryTrackerPolicy("lqr", ck),
+    "traj+mpc": lambda ck: TrajectoryTrackerPolicy("mpc-osqp", ck),
+    "mpc-projection": lambda ck: MPCProjectionPolicy("mpc-osqp", "trajectory", ck),
+    "mpc-projection-matched": lambda ck: MPCProjectionPolicy("mpc-casadi", "matched", ck),
+}
+
+
+@pytest.mark.parametrize("name", list(BUILDERS))
+def test_policies_drive_in_closed_loop(name, checkpoint, short_episodes):
+    torch.set_num_threads(1)
+    policy = BUILDERS[name](checkpoint)
+    assert policy.name == name
+    result = run_episode(policy, SCENARIO, 100_000)
+    controls = result.trace.controls
+    assert controls.shape[0] >= 5 and np.isfinite(controls).all()
+    assert set(np.unique(controls[:, 0])) <= {0.0, 1.0}
+    assert result.trace.events == []
+
+
+def test_hydranext_step_records_matching(checkpoint, scene):
+    observation, context = scene
+    policy = HydraNeXtPolicy(checkpoint, num_proposals=6)
+    policy.reset(context)
+    out = policy.act(observation, context)
+    info = out.info
+    assert "fallback" not in info
+    assert set(info["votes"]) == {"pid", "ctrl", "dp_traj", "dp_ctrl"}
+    assert 0 <= info["i"] < 6 and 0 <= info["j"] < 6
+    last = policy.last
+    assert last.proposals.shape == (6, 10, 3) and last.refinement.proposal_rollouts.shape[0] == 6
+    assert last.control == out.control
+    assert set(last.timings_ms) >= {"encoder", "pi_traj", "pi_ctrl", "pi_dp", "pid", "refine"}
+
+
+def test_same_seed_same_controls(checkpoint, short_episodes):
+    torch.set_num_threads(1)
+    runs = [run_episode(HydraNeXtPolicy(checkpoint), SCENARIO, 100_002) for _ in range(2)]
+    np.testing.assert_array_equal(runs[0].trace.controls, runs[1].trace.controls)
+
+
+def test_seed_drives_the_proposals(checkpoint, scene):
+    observation, context = scene
+    proposals = []
+    for seed in (5, 5, 6):
+        policy = HydraNeXtPolicy(checkpoint)
+        policy.reset(EpisodeContext(context.scenario_id, context.route, 0.1, seed))
+        policy.act(observation, context)
+        proposals.append(policy.last.proposals)
+    np.testing.assert_array_equal(proposals[0], proposals[1])
+    assert not np.array_equal(proposals[0], proposals[2])
+
+
+def test_sampler_overrides_leave_the_shared_model_alone(checkpoint, scene):
+    observation, context = scene
+    policy = HydraNeXtPolicy(checkpoint, num_proposals=3, sampler="ddpm", inference_steps=5)
+    dp = policy.model.pi_dp
+    before = (dp.cfg, dp.sampler, type(dp.sampler).__name__, dp.sampler.num_inference_steps)
+    policy.reset(context)
+    out = policy.act(observation, context)
+    assert "fallback" not in out.info and policy.last.proposals.shape == (3, 10, 3)
+    assert type(policy._scheduler).__name__ == "DDPMScheduler"
+    assert len(policy._scheduler.timesteps) == 5
+    after = (dp.cfg, dp.sampler, type(dp.sampler).__name__, dp.sampler.num_inference_steps)
+    assert after == before
+    with pytest.raises(ValueError, match="inference_steps"):
+        HydraNeXtPolicy(checkpoint, inference_steps=10_000)
+    with pytest.raises(ValueError, match="sampler"):
+        HydraNeXtPolicy(checkpoint, sampler="euler")
+    with pytest.raises(ValueError, match="solver"):
+        MPCProjectionPolicy("lqr", checkpoint=checkpoint)
+    with pytest.raises(ValueError, match="target"):
+        MPCProjectionPolicy("mpc-osqp", "anchor", checkpoint)
+
+
+def nan_like_sample(*scene, num_proposals=None, generator=None, **_):
+    return torch.full((1, num_proposals or 10, 10, 2), float("nan"))
+
+
+def test_nan_proposals_fall_back_to_the_two_branch_ensemble(
+    checkpoint, scene, monkeypatch, short_episodes
+):
+    observation, context = scene
+    policy = HydraNeXtPolicy(checkpoint)
+    monkeypatch.setattr(policy.model.pi_dp, "sample", nan_like_sample)
+    policy.reset(context)
+    out = policy.act(observation, context)
+    assert "pi_dp" in out.info["fallback"]
+    assert set(out.info["votes"]) == {"pid", "ctrl"} and out.info["tau"] == 1
+    assert policy.last.proposals is None
+    result = run_episode(policy, SCENARIO, 100_000)
+    assert np.isfinite(result.trace.controls).all()
+    assert len(result.trace.events) == result.trace.controls.shape[0]
+    assert all("pi_dp" in e["fallback"] for e in result.trace.events)
+
+
+def test_partly_nan_proposals_are_dropped(checkpoint, scene, monkeypatch):
+    observation, context = scene
+    policy = HydraNeXtPolicy(checkpoint, num_proposals=4)
+    real = policy.model.pi_dp.sample
+
+    def some_nan(*args, **kwargs):
+        actions = real(*args, **kwargs).clone()
+        actions[:, 1] = float("nan")
+        return actions
+
+    monkeypatch.setattr(policy.model.pi_dp, "sample", some_nan)
+    policy.reset(context)
+    out = policy.act(observation, context)
+    assert "1 non-finite proposals" in out.info["fallback"]
+    assert policy.last.proposals.shape == (3, 10, 3) and len(out.info["votes"]) == 4
+
+
+def test_failures_fall_back_to_pid_then_brake(checkpoint, scene, monkeypatch):
+    observation, context = scene
+    policy = HydraNeXtPolicy(checkpoint)
+    policy.reset(context)
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("boom")
+
+    monkeypatch.setattr("planner.hydranext.refine", broken)
+    out = policy.act(observation, context)
+    assert "refinement failed" in out.info["fallback"] and "PID(T)" in out.info["fallback"]
+    assert out.control == policy.last.pid_control
+
+    monkeypatch.setattr(policy.model.pi_traj, "select", lambda *a, **k: broken())
+    monkeypatch.setattr(policy.model.pi_dp, "sample", nan_like_sample)
+    monkeypatch.setattr(policy.model.pi_ctrl, "decode", lambda *a, **k: broken())
+    out = policy.act(observation, context)
+    assert out.control.brake == 1 and out.control.steer == 0.0
+    assert "safe brake" in out.info["fallback"] and "pi_traj failed" in out.info["fallback"]
+
+
+def test_dp_traj_applies_the_matched_proposal(checkpoint, scene):
+    observation, context = scene
+    policy = DiffusionTrajectoryPolicy(checkpoint)
+    policy.reset(context)
+    out = policy.act(observation, context)
+    first = policy.last.proposals[out.info["i"], 0]
+    np.testing.assert_allclose(out.control.as_array(), first)
+    assert "pi_ctrl" not in policy.last.timings_ms
+
+
+def test_two_branch_policy_skips_pi_dp(checkpoint, scene):
+    observation, context = scene
+    policy = TrajectoryControlPolicy(checkpoint)
+    policy.reset(context)
+    out = policy.act(observation, context)
+    assert policy.refinement == RefinementConfig(tau=1, candidates=("pid", "ctrl"))
+    assert "pi_dp" not in policy.last.timings_ms and set(out.info["votes"]) == {"pid", "ctrl"}
+
+
+def test_mpc_failure_uses_the_tracker_fallback(checkpoint, scene, monkeypatch):
+    observation, context = scene
+    policy = MPCProjectionPolicy("mpc-osqp", "matched", checkpoint)
+    policy.reset(context)
+    first = policy.act(observation, context)
+    assert "fallback" not in first.info and "i" in first.info
+    failed = SolveResult(False, "forced failure", 0, None, None)
+    monkeypatch.setattr(policy.tracker, "_solve", lambda *a, **k: failed)
+    out = policy.act(observation, context)
+    assert "shifted_plan" in out.info["fallback"] and np.isfinite(out.control.as_array()).all()
+    policy.reset(context)
+    out = policy.act(observation, context)
+    assert "stop" in out.info["fallback"]
