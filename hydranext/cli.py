@@ -189,12 +189,34 @@ def _openloop(args: argparse.Namespace) -> int:
     return 0
 
 
+DEMO_POLICIES = "expert,traj+pid,ctrl,dp-rand,hydranext"
+
+
 def _demo(args: argparse.Namespace) -> int:
     _pin_threads()
-    from bench import trackers
+    from learned.policies import checkpoint_path
+    from sim.evaluate import evaluate, format_table
+    from sim.scenarios import resolve_scenarios
+    from sim.seeds import EVAL_SEEDS
 
-    print("hydranext demo: closed-loop tracker benchmark on the bicycle (shipped defaults)")
-    trackers.main(args.json, None, 1)
+    checkpoint = checkpoint_path()
+    if not (checkpoint / "config.json").exists():
+        print(f"hydranext demo: no checkpoint at {checkpoint}", file=sys.stderr)
+        return 2
+    print(
+        f"hydranext demo: the shipped checkpoint ({checkpoint.name}) and the expert in closed "
+        f"loop, one evaluation episode per scenario, {args.workers} workers"
+    )
+    results = evaluate(
+        DEMO_POLICIES.split(","),
+        resolve_scenarios("all"),
+        list(EVAL_SEEDS),
+        1,
+        args.out,
+        workers=args.workers,
+    )
+    print(format_table(results))
+    print(f"results written to {args.out}/results.json and {args.out}/report.md")
     return 0
 
 
@@ -266,15 +288,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     tr = sub.add_parser("train", help="train pi_traj, pi_ctrl and pi_dp on a collection")
     tr.add_argument("--data", default="data/train", help="collection directory (%(default)s)")
-    tr.add_argument("--out", default="runs/checkpoint", help="checkpoint directory (%(default)s)")
-    tr.add_argument("--steps", type=int, default=3000, help="optimiser steps (%(default)s)")
+    tr.add_argument(
+        "--out", default="checkpoints/hydranext", help="checkpoint directory (%(default)s)"
+    )
+    tr.add_argument("--steps", type=int, default=5000, help="optimiser steps (%(default)s)")
     tr.add_argument("--batch-size", type=int, default=128)
     tr.add_argument("--traj-batch-size", type=int, default=32, help="samples per step for pi_traj")
-    tr.add_argument("--lr", type=float, default=2e-4)
+    tr.add_argument("--lr", type=float, default=1e-3)
     tr.add_argument("--vocab-size", type=int, default=1024)
     tr.add_argument("--d-model", type=int, default=64)
     tr.add_argument("--seed", type=int, default=0)
-    tr.add_argument("--threads", type=int, default=2, help="torch threads")
+    tr.add_argument("--threads", type=int, default=1, help="torch threads (%(default)s)")
     tr.set_defaults(func=_train)
 
     ol = sub.add_parser("openloop", help="open-loop report of a checkpoint on held-out samples")
@@ -284,7 +308,8 @@ def build_parser() -> argparse.ArgumentParser:
     ol.set_defaults(func=_openloop)
 
     demo = sub.add_parser("demo", help="the main job on the shipped defaults")
-    demo.add_argument("--json", metavar="PATH", help="also write the JSON results here")
+    demo.add_argument("--workers", type=int, default=2, help="parallel episodes (%(default)s)")
+    demo.add_argument("--out", default="runs/demo", help="output directory (%(default)s)")
     demo.set_defaults(func=_demo)
 
     for name, text in PENDING.items():

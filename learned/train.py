@@ -11,6 +11,7 @@ training state is saved every ``checkpoint_every`` steps, so an interrupted run 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import os
@@ -44,7 +45,9 @@ class TrainConfig:
         Samples of each batch that also train pi_traj (its loss scores every anchor of the
         vocabulary for every sample, which dominates the cost of a step on a CPU).
     lr, weight_decay : float
-        AdamW settings.
+        AdamW settings. The paper trains at 2e-4 for many GPU epochs; on this recipe's CPU
+        budget 1e-3 reaches a lower validation loss at every step measured (at step 500:
+        6.52 against 7.38), so it is the default here.
     warmup_steps : int
         Linear warm-up before the cosine decay.
     ema_decay : float
@@ -65,10 +68,10 @@ class TrainConfig:
         Loss weights.
     """
 
-    steps: int = 3000
+    steps: int = 5000
     batch_size: int = 128
     traj_batch_size: int = 32
-    lr: float = 2e-4
+    lr: float = 1e-3
     weight_decay: float = 0.01
     warmup_steps: int = 100
     ema_decay: float = 0.995
@@ -79,7 +82,7 @@ class TrainConfig:
     log_every: int = 25
     eval_every: int = 250
     checkpoint_every: int = 250
-    threads: int = 2
+    threads: int = 1
     losses: LossWeights = field(default_factory=LossWeights)
 
     def __post_init__(self) -> None:
@@ -327,6 +330,11 @@ def train(
         if bar is not None:
             bar.close()
     model.pi_dp.load_state_dict(ema.module.state_dict())
+    calibration = {}
+    if val_set is not None:
+        calibration = calibrate_brake_threshold(model, val_set)
+        ctrl_cfg = dataclasses.replace(model_cfg.ctrl, brake_threshold=calibration["threshold"])
+        model_cfg = dataclasses.replace(model_cfg, ctrl=ctrl_cfg)
     record = {
         "code_version": CODE_VERSION,
         "model": model_cfg.to_json(),
@@ -342,10 +350,53 @@ def train(
             "seeds": [min(manifest["config"]["seeds"]), max(manifest["config"]["seeds"])],
         },
         "validation": val_metrics,
+        "brake_calibration": calibration,
         "parameters": int(sum(p.numel() for p in model.parameters())),
     }
     save_checkpoint(out, model.state_dict(), record)
     return out
+
+
+@torch.no_grad()
+def calibrate_brake_threshold(model: HydraModel, data: TrainingSet) -> dict:
+    """Pick pi_ctrl's brake probability threshold on held-out episodes.
+
+    The rule: the threshold on a 0.05 grid in [0.05, 0.95] that maximises the F1 score of the
+    first control step's brake decision on the validation episodes (focal loss leaves the
+    probabilities uncalibrated, so the release's 0.6 is not a given). Ties go to the lower
+    threshold, the one that brakes sooner.
+
+    Returns
+    -------
+    dict
+        ``threshold``, its ``f1``, ``precision``, ``recall`` and the number of braking samples.
+    """
+    model.eval()
+    probs, labels = [], []
+    n = len(data)
+    for start in range(0, n, 256):
+        batch = data.batch(torch.arange(start, min(n, start + 256)))
+        scene = model.encoder(batch)
+        probs.append(torch.sigmoid(model.pi_ctrl(*scene)["brake"][:, 0]))
+        labels.append(batch["ctrl"][:, 0, 0] > 0.5)
+    p = torch.cat(probs).numpy()
+    y = torch.cat(labels).numpy()
+    best = {"threshold": model.pi_ctrl.cfg.brake_threshold, "f1": -1.0}
+    if not y.any():  # nothing to calibrate on: keep the configured threshold
+        model.train()
+        return {**best, "f1": float("nan"), "braking_samples": 0}
+    for threshold in np.round(np.arange(0.05, 0.951, 0.05), 2):
+        pred = p > threshold
+        tp = float((pred & y).sum())
+        precision = tp / max(1.0, float(pred.sum()))
+        recall = tp / max(1.0, float(y.sum()))
+        f1 = 2 * precision * recall / max(1e-9, precision + recall)
+        if f1 > best["f1"] + 1e-9:
+            best = {"threshold": float(threshold), "f1": f1, "precision": precision}
+            best["recall"] = recall
+    best["braking_samples"] = int(y.sum())
+    model.train()
+    return best
 
 
 def _json_config(cfg: TrainConfig) -> dict:

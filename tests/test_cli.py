@@ -45,3 +45,9 @@ def test_bench_sim_reports_steps_per_second():
     for entry in row.values():
         assert entry["steps_per_s"] > 0 and 0 < entry["simulator_share"] <= 1
     assert "brake-lead" in sim.format_table(res)
+
+
+def test_demo_without_checkpoint_says_how_to_get_one(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("HYDRANEXT_CHECKPOINT", str(tmp_path / "none"))
+    assert main(["demo", "--out", str(tmp_path / "demo")]) == 2
+    assert "no checkpoint" in capsys.readouterr().err

@@ -212,3 +212,10 @@ def test_openloop_report(checkpoint, collection):
     states = rollout_controls(arrays["ctrl_seq"][:, None].astype(float), arrays["ego"][:, 0])
     err = np.linalg.norm(states[:, 0, 1:, :2] - arrays["ego_future"][:, :10, :2], axis=-1)
     assert np.median(err[:, -1]) < 0.05
+
+
+def test_brake_threshold_is_calibrated_on_validation(checkpoint):
+    _, record = load_checkpoint(checkpoint)
+    calibration = record["brake_calibration"]
+    assert record["model"]["ctrl"]["brake_threshold"] == calibration["threshold"]
+    assert 0.0 < calibration["threshold"] < 1.0
