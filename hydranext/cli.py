@@ -7,23 +7,24 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-PENDING = {
-    "ablate": "the paper's ablations (the planner issue)",
+ABLATIONS: dict[str, list[str]] = {
+    "tau": [f"hydranext@tau={tau}" for tau in (1, 2, 3, 4)],
+    "proposals": [f"hydranext@n={n}" for n in (5, 10, 20)],
+    "sampler": [
+        "hydranext@sampler=ddpm,steps=100",
+        "hydranext@sampler=ddim,steps=20",
+        "hydranext@sampler=ddim,steps=10",
+    ],
+    "matching": ["hydranext@matching=trajectory", "hydranext@matching=release"],
+    "branches": ["traj+pid", "ctrl", "dp-rand", "dp-traj", "traj+ctrl", "hydranext"],
 }
+"""The studies of ``hydranext ablate``: the policy variants each one compares."""
 
 
 def _pin_threads() -> None:
     import torch
 
     torch.set_num_threads(1)
-
-
-def _not_yet(name: str) -> int:
-    print(
-        f"hydranext {name}: not yet available: {PENDING.get(name, name)} has not landed.",
-        file=sys.stderr,
-    )
-    return 2
 
 
 def _bench(args: argparse.Namespace) -> int:
@@ -40,12 +41,17 @@ def _bench(args: argparse.Namespace) -> int:
         policies = args.policies.split(",") if args.policies else ["idm", "expert"]
         sim.main(args.json, policies, args.repeats)
         return 0
-    return _not_yet(f"bench {args.target}")
+    if args.target == "planner":
+        from bench import planner
+
+        planner.main(args.json, args.repeats)
+        return 0
+    raise AssertionError(f"unhandled bench target {args.target!r}")  # argparse restricts it
 
 
 def _eval(args: argparse.Namespace) -> int:
     _pin_threads()
-    from planner.registry import POLICY_NAMES
+    from planner.registry import POLICY_NAMES, parse_policy_name
     from sim.evaluate import evaluate, format_table
     from sim.scenarios import resolve_scenarios
     from sim.seeds import EVAL_SEEDS, parse_seeds
@@ -61,12 +67,12 @@ def _eval(args: argparse.Namespace) -> int:
     if duplicated:
         print(f"duplicated policy {duplicated[0]!r} in {args.policy!r}", file=sys.stderr)
         return 2
-    unknown = [p for p in policies if p not in POLICY_NAMES]
-    if unknown:
-        print(
-            f"unknown policy {unknown[0]!r}; choose from {', '.join(POLICY_NAMES)}", file=sys.stderr
-        )
-        return 2
+    for name in policies:
+        try:
+            parse_policy_name(name)
+        except ValueError as exc:
+            print(str(exc), file=sys.stderr)
+            return 2
     try:
         scenarios = resolve_scenarios(args.scenarios)
         seeds = parse_seeds(args.seeds) if args.seeds else list(EVAL_SEEDS)
@@ -192,6 +198,31 @@ def _openloop(args: argparse.Namespace) -> int:
 DEMO_POLICIES = "expert,traj+pid,ctrl,dp-rand,hydranext"
 
 
+def _ablate(args: argparse.Namespace) -> int:
+    _pin_threads()
+    from sim.evaluate import evaluate, format_table
+    from sim.scenarios import resolve_scenarios
+    from sim.seeds import EVAL_SEEDS, parse_seeds
+
+    if args.episodes < 1 or args.workers < 1:
+        print("--episodes and --workers must be at least 1", file=sys.stderr)
+        return 2
+    try:
+        scenarios = resolve_scenarios(args.scenarios)
+        seeds = parse_seeds(args.seeds) if args.seeds else list(EVAL_SEEDS)
+    except ValueError as exc:
+        print(str(exc), file=sys.stderr)
+        return 2
+    out = f"{args.out}/{args.study}"
+    results = evaluate(
+        ABLATIONS[args.study], scenarios, seeds, args.episodes, out, workers=args.workers
+    )
+    print(f"ablation {args.study!r}: {', '.join(ABLATIONS[args.study])}")
+    print(format_table(results))
+    print(f"results written to {out}/results.json and {out}/report.md")
+    return 0
+
+
 def _demo(args: argparse.Namespace) -> int:
     _pin_threads()
     from learned.policies import checkpoint_path
@@ -307,23 +338,27 @@ def build_parser() -> argparse.ArgumentParser:
     ol.add_argument("--json", metavar="PATH", help="also write the JSON report here")
     ol.set_defaults(func=_openloop)
 
+    ab = sub.add_parser("ablate", help="the paper's ablations on the suite")
+    ab.add_argument("study", choices=sorted(ABLATIONS), help="which comparison")
+    ab.add_argument("--scenarios", default="all", help="'all', a group, an id, or a comma list")
+    ab.add_argument("--episodes", type=int, default=5, help="episodes per scenario (%(default)s)")
+    ab.add_argument("--seeds", default=None, help="default: the evaluation range")
+    ab.add_argument("--workers", type=int, default=2)
+    ab.add_argument("--out", default="runs/ablate", help="output directory (%(default)s)")
+    ab.set_defaults(func=_ablate)
+
     demo = sub.add_parser("demo", help="the main job on the shipped defaults")
     demo.add_argument("--workers", type=int, default=2, help="parallel episodes (%(default)s)")
     demo.add_argument("--out", default="runs/demo", help="output directory (%(default)s)")
     demo.set_defaults(func=_demo)
 
-    for name, text in PENDING.items():
-        pending = sub.add_parser(name, help=f"{text} (not yet available)")
-        pending.set_defaults(func=lambda args, name=name: _not_yet(name), pending=True)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``hydranext`` command line."""
     parser = build_parser()
-    args, extra = parser.parse_known_args(argv)
-    if extra and not getattr(args, "pending", False):
-        parser.error(f"unrecognized arguments: {' '.join(extra)}")
+    args = parser.parse_args(argv)
     if args.command == "eval" and args.episodes is None and args.seeds is None:
         args.episodes = 2
     if getattr(args, "repeats", 1) < 1:

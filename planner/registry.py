@@ -79,13 +79,74 @@ POLICIES: dict[str, Callable[[], Policy]] = {
 POLICY_NAMES: tuple[str, ...] = tuple(POLICIES)
 
 
+VARIANT_KEYS: dict[str, type] = {
+    "tau": int,
+    "n": int,
+    "sampler": str,
+    "steps": int,
+    "matching": str,
+}
+"""Settings a ``hydranext@key=value,...`` variant may change (ablations): brake votes, number of
+proposals, diffusion sampler and its steps, matching distance."""
+
+
+def parse_policy_name(name: str) -> tuple[str, dict]:
+    """Split ``name`` into a registered policy and its variant settings.
+
+    ``"hydranext@tau=1,n=5"`` gives ``("hydranext", {"tau": 1, "n": 5})``; a plain name gives
+    an empty dict.
+
+    Raises
+    ------
+    ValueError
+        For an unknown policy, a variant of a policy other than ``hydranext``, an unknown key
+        or a value of the wrong type; the message names it.
+    """
+    base, _, spec = str(name).partition("@")
+    if base not in POLICIES:
+        raise ValueError(f"unknown policy {base!r}; choose from {', '.join(POLICY_NAMES)}")
+    if not spec:
+        return base, {}
+    if base != "hydranext":
+        raise ValueError(f"only hydranext takes @variant settings, got {name!r}")
+    settings: dict = {}
+    for item in spec.split(","):
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep or key not in VARIANT_KEYS:
+            raise ValueError(
+                f"bad variant setting {item!r} in {name!r}; use key=value with key in "
+                f"{', '.join(VARIANT_KEYS)}"
+            )
+        try:
+            settings[key] = VARIANT_KEYS[key](value.strip())
+        except ValueError as exc:
+            raise ValueError(f"bad value for {key!r} in {name!r}: {value!r}") from exc
+    return base, settings
+
+
+def _variant(settings: dict) -> Policy:
+    from planner.hydranext import HydraNeXtPolicy
+    from planner.refinement import RefinementConfig
+
+    refinement = RefinementConfig(
+        tau=settings.get("tau", 2), matching=settings.get("matching", "trajectory")
+    )
+    return HydraNeXtPolicy(
+        refinement=refinement,
+        num_proposals=settings.get("n"),
+        sampler=settings.get("sampler"),
+        inference_steps=settings.get("steps"),
+    )
+
+
 def policy_version(name: str) -> str:
     """Return what ``name``'s behaviour depends on beyond its code: the checkpoint's hash.
 
     Empty for rule-based policies and when no checkpoint exists yet (building the policy then
     fails with the message that says how to train one).
     """
-    if name not in LEARNED_POLICIES:
+    if parse_policy_name(name)[0] not in LEARNED_POLICIES:
         return ""
     import json
 
@@ -104,10 +165,10 @@ def make_policy(name: str) -> Policy:
     Raises
     ------
     ValueError
-        If ``name`` is unknown; the message lists the known names.
+        If ``name`` is unknown (the message lists the known names) or a bad variant (see
+        :func:`parse_policy_name`).
     """
-    if name not in POLICIES:
-        raise ValueError(f"unknown policy {name!r}; choose from {', '.join(POLICY_NAMES)}")
-    policy = POLICIES[name]()
+    base, settings = parse_policy_name(name)
+    policy = _variant(settings) if settings else POLICIES[base]()
     policy.name = name
     return policy

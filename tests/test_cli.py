@@ -8,9 +8,13 @@ from controllers.registry import TRACKER_NAMES, make_tracker
 from hydranext.cli import main
 
 
-def test_pending_commands_say_so(capsys):
-    assert main(["ablate", "--epochs", "1"]) == 2
-    assert "not yet available" in capsys.readouterr().err
+def test_ablation_studies_name_valid_policies():
+    from hydranext.cli import ABLATIONS
+    from planner.registry import parse_policy_name
+
+    for names in ABLATIONS.values():
+        for name in names:
+            parse_policy_name(name)
 
 
 def test_bench_trackers_writes_json(tmp_path, capsys):
