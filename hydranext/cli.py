@@ -7,6 +7,9 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+DEFAULT_COMPARISON = "expert,traj+pid,traj+ctrl,dp-traj,mpc-projection,hydranext"
+"""What ``hydranext eval`` compares without ``--policy``."""
+
 ABLATIONS: dict[str, list[str]] = {
     "tau": [f"hydranext@tau={tau}" for tau in (1, 2, 3, 4)],
     "proposals": [f"hydranext@n={n}" for n in (5, 10, 20)],
@@ -16,6 +19,7 @@ ABLATIONS: dict[str, list[str]] = {
         "hydranext@sampler=ddim,steps=10",
     ],
     "matching": ["hydranext@matching=trajectory", "hydranext@matching=release"],
+    "policy": ["hydranext@proposals=dp", "hydranext@proposals=ctrl"],
     "branches": ["traj+pid", "ctrl", "dp-rand", "dp-traj", "traj+ctrl", "hydranext"],
 }
 """The studies of ``hydranext ablate``: the policy variants each one compares."""
@@ -56,6 +60,8 @@ def _eval(args: argparse.Namespace) -> int:
     from sim.scenarios import resolve_scenarios
     from sim.seeds import EVAL_SEEDS, parse_seeds
 
+    if args.policy is None:
+        args.policy = ",".join(POLICY_NAMES) if args.full else DEFAULT_COMPARISON
     policies = [p.strip() for p in args.policy.split(",") if p.strip()]
     if not policies:
         print(
@@ -272,8 +278,13 @@ def build_parser() -> argparse.ArgumentParser:
     ev = sub.add_parser("eval", help="closed-loop evaluation in highway-env")
     ev.add_argument(
         "--policy",
-        default="idm,lane-mpc,expert",
-        help="comma-separated policy names (default: %(default)s)",
+        default=None,
+        help=f"comma-separated policy names (default: {DEFAULT_COMPARISON})",
+    )
+    ev.add_argument(
+        "--full",
+        action="store_true",
+        help="the full table: every named policy, 10 episodes per scenario (>= 20 per group)",
     )
     ev.add_argument("--scenarios", default="all", help="'all', a group, an id, or a comma list")
     ev.add_argument(
@@ -360,7 +371,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command == "eval" and args.episodes is None and args.seeds is None:
-        args.episodes = 2
+        args.episodes = 10 if args.full else 2
     if getattr(args, "repeats", 1) < 1:
         print(f"--repeats must be at least 1, got {args.repeats}", file=sys.stderr)
         return 2

@@ -111,6 +111,47 @@ class ModelPolicy(LearnedPolicy):
         return decoded["controls"][0].numpy().astype(float)
 
 
+def control_decoder_proposals(decoded: dict, count: int, horizon: int) -> np.ndarray:
+    """Top-``count`` control tuples of pi_ctrl's first step, each held for ``horizon`` steps.
+
+    The ablation that replaces pi_dp's proposals by the control decoder's own (the paper's
+    "top-N pi_ctrl" row). Every (brake, throttle bin, steer bin) combination of the first step
+    is scored by its probability under pi_ctrl's independent heads: ``(1 - p_brake) p_throttle
+    p_steer`` without braking and ``p_brake p_steer`` with it; the ``count`` most likely become
+    constant 10 Hz sequences.
+
+    Parameters
+    ----------
+    decoded : dict
+        :meth:`learned.pi_ctrl.ControlDecoder.decode` output for a batch of one.
+    count : int
+        Proposals wanted.
+    horizon : int
+        Steps per proposal.
+
+    Returns
+    -------
+    ndarray, shape (count, horizon, 3)
+    """
+    p_brake = float(decoded["brake_prob"][0, 0])
+    p_throttle = decoded["throttle_prob"][0, 0].numpy().astype(float)
+    p_steer = decoded["steer_prob"][0, 0].numpy().astype(float)
+    throttle_bins = np.asarray(decoded["throttle_bins"], dtype=float)
+    steer_bins = np.asarray(decoded["steer_bins"], dtype=float)
+    tuples, scores = [], []
+    for j, steer in enumerate(steer_bins):
+        tuples.append((1.0, 0.0, steer))
+        scores.append(p_brake * p_steer[j])
+        for i, throttle in enumerate(throttle_bins):
+            tuples.append((0.0, throttle, steer))
+            scores.append((1.0 - p_brake) * p_throttle[i] * p_steer[j])
+    order = np.argsort(-np.asarray(scores), kind="stable")[:count]
+    chosen = np.asarray(tuples)[order]
+    if chosen.shape[0] < count:  # fewer combinations than asked: repeat the best ones
+        chosen = np.resize(chosen, (count, 3))
+    return np.repeat(chosen[:, None, :], horizon, axis=1)
+
+
 class ProposalSampling:
     """pi_dp sampling with run-time overrides of N, the sampler and its number of steps.
 
@@ -151,6 +192,12 @@ class ProposalSampling:
         """Return the N decoded proposals ``(N, horizon, 3)`` (may contain NaN)."""
         dp = self.model.pi_dp
         n = self.dp_config.num_proposals
+        if getattr(self, "proposal_source", "dp") == "ctrl":
+            ctrl = self.model.pi_ctrl
+            decoded = dict(ctrl.decode(ctrl(*scene)))
+            decoded["throttle_bins"] = ctrl.cfg.throttle_bins
+            decoded["steer_bins"] = ctrl.cfg.steer_bins
+            return control_decoder_proposals(decoded, n, self.dp_config.horizon)
         if self._scheduler is None:
             actions = dp.sample(*scene, num_proposals=n, generator=self.generator)
         else:
@@ -202,8 +249,12 @@ class HydraNeXtPolicy(ProposalSampling, ModelPolicy):
         sampler: str | None = None,
         inference_steps: int | None = None,
         model: HydraModel | None = None,
+        proposal_source: str = "dp",
     ) -> None:
         super().__init__(checkpoint, model)
+        if proposal_source not in ("dp", "ctrl"):
+            raise ValueError(f"proposal_source must be 'dp' or 'ctrl', got {proposal_source!r}")
+        self.proposal_source = proposal_source
         if refinement is None:
             refinement = self.default_refinement()
         if not isinstance(refinement, RefinementConfig):

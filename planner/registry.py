@@ -85,9 +85,11 @@ VARIANT_KEYS: dict[str, type] = {
     "sampler": str,
     "steps": int,
     "matching": str,
+    "proposals": str,
 }
 """Settings a ``hydranext@key=value,...`` variant may change (ablations): brake votes, number of
-proposals, diffusion sampler and its steps, matching distance."""
+proposals, diffusion sampler and its steps, matching distance, where proposals come from
+(``dp``: the diffusion policy, ``ctrl``: the control decoder's top-N tuples)."""
 
 
 def parse_policy_name(name: str) -> tuple[str, dict]:
@@ -137,6 +139,7 @@ def _variant(settings: dict) -> Policy:
         num_proposals=settings.get("n"),
         sampler=settings.get("sampler"),
         inference_steps=settings.get("steps"),
+        proposal_source=settings.get("proposals", "dp"),
     )
 
 
