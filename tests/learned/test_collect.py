@@ -18,7 +18,7 @@ SCENARIO = "hydranext/signs-yield-v0"
 
 
 def small_config() -> CollectConfig:
-    return CollectConfig(scenarios=(SCENARIO,), seeds=(3, 4), shard_episodes=1, sample_every=3)
+    return CollectConfig(scenarios=(SCENARIO,), seeds=(3, 6), shard_episodes=1, sample_every=3)
 
 
 def test_collection_is_complete_and_valid(collection):
@@ -27,7 +27,7 @@ def test_collection_is_complete_and_valid(collection):
     arrays, loaded = load_collection(out)
     assert loaded["content_hash"] == manifest["content_hash"]
     assert arrays["step"].shape[0] == manifest["samples"] > 0
-    assert set(np.unique(arrays["seed"])) <= {3, 4}
+    assert set(np.unique(arrays["seed"])) == {3, 6}  # both episodes yield samples
     assert np.all(arrays["step"] % 3 == 0)
     # brake and throttle are exclusive, values in range
     ctrl = arrays["ctrl_seq"]
