@@ -10,12 +10,17 @@ against forecast traffic, scores them
 (no at-fault collision, drivable area, ego progress, time to collision, comfort, and staying in
 the route lane), and tracks the best one with a tracker from :mod:`controllers`. It is the
 teacher of the learned decoders and the upper bound of the comparison.
+
+Where the route crosses priority traffic, :mod:`planner.junction` decides whether to go
+through or to give way: giving way puts a stop line before the conflict zone into every
+proposal's speed profile; going adds a brisk "go" profile (it follows only traffic that goes
+the route's way) and raises the acceleration limit to the one the gap check assumed.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -23,6 +28,7 @@ from controllers.base import ReferenceTrajectory
 from controllers.registry import make_tracker
 from dynamics import KinematicBicycle, VehicleParams
 from planner.forecast import AgentForecast, forecast_agents
+from planner.junction import GapAcceptance, JunctionConfig
 from planner.local_path import LocalPath
 from planner.policy import EpisodeContext, Policy, PolicyOutput
 from sim.observation import LanePolylines, Observation
@@ -49,14 +55,24 @@ class ExpertConfig:
         deceleration [m/s^2].
     stop_decel : float
         Deceleration of the emergency-stop profile [m/s^2].
+    line_decel : float
+        At a stop line (:mod:`planner.junction`) the proposals brake once stopping at the
+        line needs this deceleration, at the deceleration that stops them there [m/s^2].
     preview_s : float
         IDM aims at the lowest speed limit within this much time ahead [s].
     collision_margin : float
         Added to every footprint circle radius [m].
     weights : tuple of float
         Weights of (progress, time to collision, comfort, route lane).
+    progress_carry_s : float
+        Progress counts the distance driven plus the final speed times this [s].
+    go_bonus : float
+        Added to the score of the junction's "go" proposals (brisk, behind traffic going the
+        route's way only) once the gap check has let the ego go.
     tracker : str
         Registered tracker that follows the chosen proposal.
+    junction : JunctionConfig
+        Gap acceptance where the route crosses priority traffic (:mod:`planner.junction`).
     """
 
     horizon_s: float = 4.0
@@ -69,12 +85,16 @@ class ExpertConfig:
     idm_accel: float = 2.0
     idm_decel: float = 3.0
     stop_decel: float = 4.0
+    line_decel: float = 2.5
     preview_s: float = 3.0
     collision_margin: float = 0.25
     ttc_times: tuple[float, ...] = (0.5, 1.0)
     weights: tuple[float, float, float, float] = (5.0, 5.0, 2.0, 1.0)
+    progress_carry_s: float = 2.0
+    go_bonus: float = 0.1
     hysteresis: float = 0.03
     tracker: str = "lqr"
+    junction: JunctionConfig = field(default_factory=JunctionConfig)
 
 
 @dataclass
@@ -131,6 +151,10 @@ class ExpertPolicy(Policy):
         self._transition: tuple[float, float, float, float] | None = None
         self._lanes: LanePolylines | None = None
         self._network_id: int | None = None
+        self.junction = GapAcceptance(self.config.junction)
+        self._feedforward = bool(getattr(self.tracker, "acceleration_feedforward", False))
+        self._near_junction = False
+        self._line: float | None = None
 
     def reset(self, context: EpisodeContext) -> None:
         """Forget the previous plan."""
@@ -139,6 +163,9 @@ class ExpertPolicy(Policy):
         self._s = None
         self._last_target = None
         self._transition = None
+        self.junction.reset()
+        self._near_junction = False
+        self._line = None
 
     # ------------------------------------------------------------------ geometry
     def _lane_cache(self, network) -> LanePolylines:
@@ -166,6 +193,17 @@ class ExpertPolicy(Policy):
         on_route = np.hypot(*(flat - rp).T) <= 0.5 * route.width_at(s_points.reshape(-1)) + 0.5
         return (on_lane | on_route).reshape(points.shape[:-1])
 
+    def _lane_alongside(self, route, s0: float, offset: float) -> bool:
+        """Whether a lane runs the route's way ``offset`` metres to its side, from ``s0`` on."""
+        lanes = self._lanes
+        s = s0 + np.array([0.0, 8.0, 16.0])
+        heading = route.heading_at(s)
+        normal = np.stack([-np.sin(heading), np.cos(heading)], axis=-1)
+        points = route.position_at(s) + offset * normal
+        d2 = ((points[:, None, :] - lanes.points[None, :, :]) ** 2).sum(-1)
+        aligned = np.cos(lanes.headings[None, :] - heading[:, None]) > math.cos(0.5)
+        return bool((np.where(aligned, d2, np.inf).min(axis=1) < 1.5**2).all())
+
     # ------------------------------------------------------------------ planning
     def plan(self, state: np.ndarray, context: EpisodeContext) -> Proposals:
         """Build, roll out and score the proposals of this step."""
@@ -186,10 +224,22 @@ class ExpertPolicy(Policy):
         width = float(route.width_at(s0))
 
         forecast = forecast_agents(road, ego, cfg.horizon_s, cfg.dt)
+        # near a junction: give way (a stop line before it) unless going through is safe
+        near_junction = self.junction.near(env, s0)
+        line = self.junction.update(env, route, s0, v0, cfg.dt)
+        self._near_junction = near_junction
+        self._line = line
 
-        # lateral targets, relative to the route lane centre (positive to the right)
-        targets = np.array(sorted({0.0, width, -width, *cfg.small_offsets}))
+        # lateral targets, relative to the route lane centre (positive to the right); near a
+        # junction an adjacent target only where a lane runs the route's way (single-lane
+        # approaches have the kerb on one side and oncoming traffic on the other)
+        adjacent = [width, -width]
+        if near_junction:
+            adjacent = [d for d in adjacent if self._lane_alongside(route, s0, d)]
+        targets = np.array(sorted({0.0, *adjacent, *cfg.small_offsets}))
         profiles = [f"idm{f:.1f}" for f in cfg.speed_fractions] + ["stop"]
+        if near_junction and line is None:
+            profiles.append("go")
         lat = np.repeat(targets, len(profiles))
         prof = profiles * len(targets)
         n = lat.size
@@ -225,16 +275,19 @@ class ExpertPolicy(Policy):
         v = np.full(n, v0)
         fractions = np.array(
             [
-                cfg.speed_fractions[i] if i < len(cfg.speed_fractions) else 0.0
+                cfg.speed_fractions[i] if i < len(cfg.speed_fractions) else 1.0
                 for i in range(len(profiles))
             ]
             * len(targets)
         )
         is_stop = np.array([p == "stop" for p in prof])
+        is_go = np.array([p == "go" for p in prof])
         s_hist = np.empty((n, steps + 1))
         v_hist = np.empty((n, steps + 1))
         s_hist[:, 0], v_hist[:, 0] = s, v
         half_len = 0.5 * self.params.length
+        # through a junction the ego drives on briskly, to clear it quickly
+        a_max = max(cfg.idm_accel, cfg.junction.accel) if near_junction else cfg.idm_accel
         for k in range(steps):
             preview = (
                 s[:, None]
@@ -253,6 +306,10 @@ class ExpertPolicy(Policy):
                 ahead = sa[None, :] - s[:, None]
                 g = ahead - half_len - 0.5 * forecast.lengths[None, :]
                 valid = in_lane & (ahead > 0.0)
+                if is_go.any():
+                    # "go" crosses the junction briskly: it follows traffic going its way only
+                    crossing = np.cos(a_heading_rel[:, k]) < math.cos(math.pi / 4)
+                    valid &= ~(is_go[:, None] & crossing[None, :])
                 g = np.where(valid, g, np.inf)
                 lead = g.argmin(axis=1)
                 gap = g[np.arange(n), lead]
@@ -266,8 +323,15 @@ class ExpertPolicy(Policy):
             s_star = np.maximum(s_star, cfg.idm_min_gap)
             free = 1.0 - (v / v_target) ** 4
             inter = np.where(np.isfinite(gap), (s_star / gap_c) ** 2, 0.0)
-            acc = cfg.idm_accel * (free - inter)
-            acc = np.clip(acc, -cfg.stop_decel, cfg.idm_accel)
+            acc = a_max * (free - inter)
+            if line is not None:
+                # stop the centre at the line: once stopping there needs `line_decel`, brake
+                # at the deceleration that does it; on the line, hold still
+                to_line = line - s
+                needed = v * v / (2.0 * np.maximum(to_line, 0.05))
+                acc = np.where(needed > cfg.line_decel, np.minimum(acc, -needed), acc)
+                acc = np.where(to_line < 0.3, -cfg.stop_decel, acc)
+            acc = np.clip(acc, -cfg.stop_decel, a_max)
             acc = np.where(is_stop, -cfg.stop_decel, acc)
             v_new = np.maximum(v + acc * cfg.dt, 0.0)
             s = s + 0.5 * (v + v_new) * cfg.dt
@@ -294,6 +358,9 @@ class ExpertPolicy(Policy):
             + w[3] * terms["route_lane"]
         ) / sum(w)
         scores = terms["no_collision"] * terms["drivable"] * weighted
+        if self.junction.state in ("go", "committed"):
+            # the gap check drove this profile through the junction: keep to it while safe
+            scores = scores + cfg.go_bonus * is_go * (scores > 0)
         if self._last_target is not None:
             scores = scores + cfg.hysteresis * (np.abs(lat - self._last_target) < 0.05) * (
                 scores > 0
@@ -399,20 +466,25 @@ class ExpertPolicy(Policy):
         on = self._drivable(rollout[:, ::5, :2], route, s_hist[:, ::5])
         terms["drivable"] = on.all(axis=1).astype(float)
         prog_s, _ = window.project(rollout[:, -1, :2])
-        progress = np.maximum(prog_s - s0, 0.0)
+        # progress, plus the way the final speed carries on: a plan stuck behind a slow car
+        # ends slow, one that has pulled out to pass ends fast
+        progress = np.maximum(prog_s - s0 + cfg.progress_carry_s * rollout[:, -1, 3], 0.0)
         safe = (terms["no_collision"] * terms["drivable"]) > 0
         best = progress[safe].max() if safe.any() else progress.max()
         terms["progress"] = np.clip(progress / max(best, 1.0), 0.0, 1.0)
         accel = np.diff(rollout[..., 3], axis=1) / cfg.dt
         yaw_rate = np.diff(np.unwrap(rollout[..., 2], axis=1), axis=1) / cfg.dt
         lat_acc = rollout[:, 1:, 3] * yaw_rate
-        jerk = np.diff(accel, axis=1) / cfg.dt
+        # jerk of the acceleration smoothed over 0.3 s, as the comfort metric filters its
+        # signals: a plan that pulls out from behind a leader steps its acceleration up
+        smooth = (accel[:, :-2] + accel[:, 1:-1] + accel[:, 2:]) / 3.0
+        jerk = np.diff(smooth, axis=1) / cfg.dt
         comfort = (
             (accel.min(axis=1) >= -4.05 - 1e-6)
             & (accel.max(axis=1) <= 2.4 + 1e-6)
             & (np.abs(lat_acc).max(axis=1) <= 4.89)
             & (np.abs(yaw_rate).max(axis=1) <= 0.95)
-            & (np.abs(jerk[:, 1:]).max(axis=1) <= 8.37 * 2)
+            & (np.abs(jerk).max(axis=1) <= 8.37 * 2)
         )
         terms["comfort"] = comfort.astype(float)
         terms["route_lane"] = (np.abs(lat) < 0.05).astype(float)
@@ -426,11 +498,23 @@ class ExpertPolicy(Policy):
         self.last = proposals
         ref = proposals.reference[proposals.best]
         times = self.config.dt * np.arange(ref.shape[0])
+        if hasattr(self.tracker, "acceleration_feedforward"):
+            # near a junction the speed must follow the plan closely (stop at the line, clear
+            # the zone on time): track the reference acceleration too
+            self.tracker.acceleration_feedforward = self._feedforward or self._near_junction
         out = self.tracker.track(state, ReferenceTrajectory.from_states(times, ref))
+        if self._line is not None and out.control is None:
+            # the speed tracker aims one horizon ahead, which under-brakes a stop a few metres
+            # away (and the binary brake turns a moderate request into coasting): brake as
+            # planned for the first step
+            planned = float(ref[1, 3] - ref[0, 3]) / self.config.dt
+            if planned < out.accel:
+                out = replace(out, accel=planned)
         info = {
             "profile": proposals.profiles[proposals.best],
             "lateral_target": float(proposals.lateral_targets[proposals.best]),
             "score": float(proposals.scores[proposals.best]),
+            "junction": self.junction.state,
         }
         if out.status.fallback:
             info["fallback"] = out.status.fallback

@@ -1,9 +1,11 @@
 """Forecasts of the other road users for the privileged expert.
 
 Each vehicle keeps its current acceleration (braking down to a stop; speeding up for at most
-``accel_time_s``) and follows its lane (its target lane while it changes lanes, with the lateral
-offset decaying), continuing onto the next lane of its own route; static objects stay put.
-Cheap, deterministic, and exact for traffic that cruises or brakes steadily.
+``accel_time_s``; a vehicle rolling backwards, as highway-env's IDM vehicles do when they keep
+braking, goes on rolling backwards) and follows its lane (its target lane while it changes
+lanes, with the lateral offset decaying), continuing onto the next lane of its own route;
+static objects stay put. Cheap, deterministic, and exact for traffic that cruises or brakes
+steadily.
 """
 
 from __future__ import annotations
@@ -13,6 +15,13 @@ from dataclasses import dataclass
 
 import numpy as np
 from highway_env.road.lane import CircularLane, SineLane, StraightLane
+
+MIN_SPEED = -40.0
+"""highway-env's lowest vehicle speed (``Vehicle.MIN_SPEED``) [m/s]."""
+
+MERGE_REACH = 150.0
+"""A vehicle is forecast to merge once its lane ends within this much beyond the distance it
+covers over the horizon [m]."""
 
 
 @dataclass
@@ -71,9 +80,13 @@ def lane_poses(
     return pos, np.array([lane.heading_at(a) for a in s])
 
 
-def _follow_lanes(vehicle, network, distances: np.ndarray, offsets: np.ndarray):
-    """Positions and headings of ``vehicle`` after driving ``distances`` along its lanes."""
-    index = getattr(vehicle, "target_lane_index", None) or vehicle.lane_index
+def _follow_lanes(vehicle, network, distances: np.ndarray, offsets: np.ndarray, index=None):
+    """Positions and headings of ``vehicle`` after driving ``distances`` along its lanes.
+
+    ``index`` is the lane to start from (by default its target lane, else its lane).
+    """
+    if index is None:
+        index = getattr(vehicle, "target_lane_index", None) or vehicle.lane_index
     lane = network.get_lane(index)
     s0, _ = lane.local_coordinates(vehicle.position)
     route = list(getattr(vehicle, "route", None) or [])
@@ -103,6 +116,44 @@ def _follow_lanes(vehicle, network, distances: np.ndarray, offsets: np.ndarray):
     return pos, head
 
 
+def merge_lane(network, index):
+    """Return the lane a vehicle on ``index`` must merge into, if its lane ends.
+
+    A lane ends where every road after it has fewer lanes than its id (an acceleration
+    lane); the vehicle then has to move to the next lane towards lower ids on its road.
+    Returns ``None`` for a lane that continues, for lane 0, and at the end of the network.
+    """
+    _from, _to, _id = index
+    following = network.graph.get(_to, {})
+    if _id == 0 or not following or any(_id < len(lanes) for lanes in following.values()):
+        return None
+    return (_from, _to, _id - 1)
+
+
+def _merge_hypothesis(agent, network, distance, times, merge_time_s):
+    """Poses of ``agent`` merging from its ending lane now, or ``None`` (see forecast)."""
+    if merge_time_s is None:
+        return None
+    index = getattr(agent, "target_lane_index", None) or agent.lane_index
+    try:
+        target = merge_lane(network, index)
+        if target is None:
+            return None
+        lane = network.get_lane(index)
+        s_here, _ = lane.local_coordinates(agent.position)
+        if lane.length - s_here > distance[-1] + MERGE_REACH:
+            return None  # the lane goes on well beyond the horizon
+        _, d_target = network.get_lane(target).local_coordinates(agent.position)
+        u = np.clip(times / merge_time_s, 0.0, 1.0)
+        offsets = d_target * (1.0 - u * u * (3.0 - 2.0 * u))
+        pos, head = _follow_lanes(agent, network, distance, offsets, index=target)
+    except (KeyError, IndexError, ValueError):
+        return None
+    pos[0] = agent.position
+    head[0] = agent.heading
+    return pos, head
+
+
 def forecast_agents(
     road,
     ego,
@@ -111,6 +162,9 @@ def forecast_agents(
     radius: float = 120.0,
     lateral_decay_s: float = 1.0,
     accel_time_s: float = 1.0,
+    agents: list | None = None,
+    keep_braking: bool = True,
+    merge_time_s: float | None = 3.0,
 ) -> AgentForecast:
     """Forecast every vehicle and object within ``radius`` of the ego.
 
@@ -128,21 +182,39 @@ def forecast_agents(
         Time constant with which an agent's offset from its (target) lane centre decays [s].
     accel_time_s : float
         A positive acceleration is held this long, then the speed stays [s].
+    agents : list, optional
+        Forecast only these vehicles and objects (still within ``radius``); all by default.
+    keep_braking : bool
+        If false, a braking vehicle is forecast at its current speed instead (an upper bound
+        on how far it gets when its braking is short-lived, e.g. a yield that is released).
+    merge_time_s : float or None
+        A vehicle on a lane that ends within reach (:func:`merge_lane`, ``MERGE_REACH``) is
+        forecast a second time, as an extra agent, moving into the lane it must merge into
+        over this long from now: it may cut in at any moment. ``None``: no such hypothesis.
     """
     times = np.arange(0.0, horizon_s + 1e-9, dt)
     positions, headings, speeds, lengths, widths, static = [], [], [], [], [], []
     network = road.network
-    for agent in list(road.vehicles) + list(road.objects):
+    candidates = list(road.vehicles) + list(road.objects) if agents is None else list(agents)
+    for agent in candidates:
         if agent is ego:
             continue
         if np.hypot(*(agent.position - ego.position)) > radius:
             continue
-        speed = max(float(agent.speed), 0.0)
+        raw_speed = float(agent.speed)
+        speed = max(raw_speed, 0.0)
         action = getattr(agent, "action", None) or {}
         accel = float(action.get("acceleration", 0.0)) if isinstance(action, dict) else 0.0
-        is_static = agent in road.objects or (speed < 0.05 and accel <= 0.0)
+        if not keep_braking:
+            accel = max(accel, 0.0)
+        # highway-env lets an IDM vehicle that keeps braking roll backwards, faster and faster
+        reversing = raw_speed < -0.05 and agent not in road.objects
+        is_static = agent in road.objects or (not reversing and speed < 0.05 and accel <= 0.0)
         held = np.minimum(times, accel_time_s) if accel > 0 else times
-        profile = np.maximum(speed + accel * held, 0.0)
+        if reversing:
+            profile = np.clip(raw_speed + accel * times, MIN_SPEED, 0.0)
+        else:
+            profile = np.maximum(speed + accel * held, 0.0)
         distance = np.concatenate([[0.0], np.cumsum(0.5 * (profile[1:] + profile[:-1]) * dt)])
         if is_static:
             profile = np.zeros_like(times)
@@ -167,6 +239,15 @@ def forecast_agents(
         lengths.append(float(agent.LENGTH))
         widths.append(float(agent.WIDTH))
         static.append(bool(is_static))
+        if not is_static:
+            merged = _merge_hypothesis(agent, network, distance, times, merge_time_s)
+            if merged is not None:  # a second agent, after the first
+                positions.append(merged[0])
+                headings.append(merged[1])
+                speeds.append(profile)
+                lengths.append(float(agent.LENGTH))
+                widths.append(float(agent.WIDTH))
+                static.append(False)
     if not positions:
         empty = np.zeros((0, times.size, 2))
         return AgentForecast(

@@ -1,0 +1,310 @@
+"""Gap acceptance at junctions: the expert's stop-line go/no-go decision.
+
+Where the route crosses priority traffic, the scenario marks the stretch of route arc length
+in which the ego is in the way (``env.conflict_zone_s``). A priority vehicle that brakes hard
+with the ego close in front of it on its heading line, while the ego is in that stretch, is a
+vehicle the ego failed to give way to (``sim.infractions``).
+
+Before the zone the expert asks, a few times a second: "if I drive through now, briskly, do
+I clear the zone without any priority vehicle braking hard for me, and without a collision?"
+It answers with the privilege it has: it copies the road (the vehicles with their own IDM,
+MOBIL and right-of-way rules; the network is shared, not copied), replaces its own driving by
+that go profile along the route, steps the copy until the ego has left the zone, and watches
+the priority vehicles as the infraction monitor does, with a margin (a lower deceleration
+threshold, a longer reach, a wider band). Priority vehicles are those whose lane has a higher
+priority than the lowest one of the route's lanes in the zone.
+
+The answer drives three states:
+
+- ``"stop"``: no; the ego gets a stop line just before the zone (all proposals stop there).
+- ``"go"``: yes; no line. While the ego could still stop comfortably, it asks again (with
+  the margins scaled by ``keep_scale``: hysteresis, so that it does not dither).
+- ``"committed"``: it went and is too close to stop comfortably, or is in the zone: it never
+  stops at the line again before it has left the zone.
+
+After waiting (stopped before the zone) for ``patience_s``, it goes at the first chance the
+copy says is collision-free, whatever the priority vehicles do: in dense priority traffic an
+acceptable gap may never come, and waiting until the time limit helps no one.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class JunctionConfig:
+    """Parameters of the gap acceptance.
+
+    Parameters
+    ----------
+    reach, band, yield_decel : float
+        The failure-to-give-way test: a priority vehicle braking harder than ``yield_decel``
+        [m/s^2] with the ego less than ``reach`` [m] ahead of it and within ``band`` [m] of
+        its heading line (``sim.infractions``: 25, 3.5, 3).
+    reach_margin, band_margin, decel_margin : float
+        Added to ``reach`` and ``band``, subtracted from ``yield_decel``.
+    keep_scale : float
+        Factor on the margins while the ego goes (hysteresis); 0: once going, only a
+        predicted collision stops it again.
+    accel : float
+        Maximum acceleration of the go profile [m/s^2] (IDM towards the speed limit); the
+        expert uses it too near the zone, so that it clears the zone as the check assumed.
+    horizon_s, dt : float
+        Longest look-ahead of the check, and its step [s].
+    check_every : int
+        Policy steps between two checks while the answer stands.
+    decide_distance : float
+        The checks start this far before the zone entry [m].
+    stop_margin : float
+        The stop line lies this far before the zone entry [m].
+    commit_decel : float
+        A going ego that would need more than this to stop before the zone commits [m/s^2].
+    max_stop_decel : float
+        A ``"stop"`` answer gives a stop line only if the ego can stop before the zone within
+        this deceleration; otherwise it commits [m/s^2].
+    patience_s : float
+        Waiting time after which the priority vehicles' braking no longer vetoes going [s];
+        negative: never.
+    radius : float
+        Vehicles farther than this from the ego are left out of the copy [m].
+    """
+
+    reach: float = 25.0
+    band: float = 3.5
+    yield_decel: float = 3.0
+    reach_margin: float = 3.0
+    band_margin: float = 0.5
+    decel_margin: float = 0.5
+    keep_scale: float = 0.0
+    accel: float = 2.4
+    horizon_s: float = 8.0
+    dt: float = 0.1
+    check_every: int = 5
+    decide_distance: float = 25.0
+    stop_margin: float = 1.0
+    commit_decel: float = 3.0
+    max_stop_decel: float = 4.0
+    patience_s: float = 8.0
+    radius: float = 120.0
+
+
+def priority_vehicles(road, ego, route, zone: tuple[float, float]) -> list:
+    """Vehicles whose lane outranks the lowest-priority lane of the route in ``zone``."""
+    network = road.network
+    lowest = math.inf
+    for index in route.lane_indices:
+        lane = network.get_lane(index)
+        start = route.s_of_lane(index, 0.0)
+        if start <= zone[1] and start + lane.length >= zone[0]:
+            lowest = min(lowest, getattr(lane, "priority", 0))
+    return [
+        v
+        for v in road.vehicles
+        if v is not ego and v.lane is not None and getattr(v.lane, "priority", 0) > lowest
+    ]
+
+
+def _steering_for(curvature: float, wheelbase: float) -> float:
+    """Front wheel angle of highway-env's bicycle that follows ``curvature`` [rad]."""
+    beta = math.asin(min(max(0.5 * wheelbase * curvature, -0.99), 0.99))
+    return math.atan(2.0 * math.tan(beta))
+
+
+def simulate_go(
+    env,
+    route,
+    s0: float,
+    v0: float,
+    config: JunctionConfig,
+    scale: float = 1.0,
+    yielding: bool = True,
+) -> str | None:
+    """Drive through the conflict zone in a copy of the road; return what went wrong, if any.
+
+    The ego follows the route's centreline with IDM towards the speed limit (maximum
+    acceleration ``config.accel``), behind vehicles ahead on the route that go its way; the
+    copy's other vehicles drive themselves.
+
+    Parameters
+    ----------
+    env : highway_env.envs.common.abstract.AbstractEnv
+        The unwrapped environment (``road``, ``ego``, ``conflict_zone_s``). It is not changed.
+    route : sim.route.Route
+        The ego's route.
+    s0, v0 : float
+        The ego's route arc length [m] and speed [m/s].
+    config : JunctionConfig
+        Parameters.
+    scale : float
+        Factor on the margins.
+    yielding : bool
+        If false, only collisions count.
+
+    Returns
+    -------
+    str or None
+        ``"collision"``, ``"yield"`` (a priority vehicle braked hard for the ego), ``"late"``
+        (still in the zone at the horizon), or ``None``.
+    """
+    cfg = config
+    zone = env.conflict_zone_s
+    source = env.road
+    # copy the vehicles (and the road that holds them), not the network
+    memo = {id(source.network): source.network}
+    road = copy.deepcopy(source, memo)
+    ego = memo[id(env.ego)]
+    road.vehicles = [
+        v for v in road.vehicles if v is ego or np.hypot(*(v.position - ego.position)) <= cfg.radius
+    ]
+    watched = {
+        id(memo[id(v)]) for v in priority_vehicles(source, env.ego, route, zone) if id(v) in memo
+    }
+    reach = cfg.reach + scale * cfg.reach_margin
+    band = cfg.band + scale * cfg.band_margin
+    threshold = cfg.yield_decel - scale * cfg.decel_margin
+    wheelbase = float(getattr(ego, "LENGTH", 5.0))
+    dt = cfg.dt
+    s, v = float(s0), max(float(v0), 0.0)
+    prev = {id(o): float(o.speed) for o in road.vehicles}
+    for _ in range(round(cfg.horizon_s / dt)):
+        # the ego's command: IDM on the route, behind what drives its way ahead of it
+        target = max(float(route.speed_limit_at(s)), 1.0)
+        accel = cfg.accel * (1.0 - (v / target) ** 4)
+        heading = float(route.heading_at(s))
+        direction = np.array([math.cos(heading), math.sin(heading)])
+        for other in road.vehicles:
+            if other is ego:
+                continue
+            rel = other.position - ego.position
+            ahead = float(rel @ direction)
+            side = float(rel[0] * direction[1] - rel[1] * direction[0])
+            along = float(other.speed) * math.cos(other.heading - heading)
+            if 0.0 < ahead < 60.0 and abs(side) < 2.5 and along > 0.3 * max(v, 1.0):
+                gap = max(ahead - 0.5 * (other.LENGTH + ego.LENGTH), 0.1)
+                star = 2.0 + 1.5 * v + v * (v - along) / (2.0 * math.sqrt(cfg.accel * 3.0))
+                accel = min(accel, cfg.accel * (1.0 - (v / target) ** 4 - (star / gap) ** 2))
+        accel = max(accel, -5.0)
+        v_next = max(v + accel * dt, 0.0)
+        s_next = s + 0.5 * (v + v_next) * dt
+        curvature = (float(route.heading_at(s_next + 1.0)) - heading + math.pi) % (
+            2.0 * math.pi
+        ) - math.pi
+        ego.action = {"steering": _steering_for(curvature, wheelbase), "acceleration": accel}
+        road.act()
+        ego.action = {"steering": _steering_for(curvature, wheelbase), "acceleration": accel}
+        road.step(dt)
+        # put the ego where the profile says
+        s, v = s_next, v_next
+        ego.position = route.position_at(s).astype(float)
+        ego.heading = float(route.heading_at(s))
+        ego.speed = v
+        ego.on_state_update()
+        if ego.crashed:
+            return "collision"
+        inside = zone[0] <= s <= zone[1]
+        if yielding and inside:
+            for other in road.vehicles:
+                if id(other) not in watched or id(other) not in prev:
+                    continue
+                if (prev[id(other)] - float(other.speed)) / dt <= threshold:
+                    continue
+                c, sn = math.cos(other.heading), math.sin(other.heading)
+                off = ego.position - other.position
+                ahead = c * off[0] + sn * off[1]
+                if 0.0 < ahead < reach and abs(-sn * off[0] + c * off[1]) < band:
+                    return "yield"
+        if s > zone[1]:
+            return None
+        prev = {id(o): float(o.speed) for o in road.vehicles}
+    return "late" if zone[0] <= s <= zone[1] else None
+
+
+class GapAcceptance:
+    """The go/no-go decision of one episode.
+
+    Parameters
+    ----------
+    config : JunctionConfig, optional
+        Parameters.
+    """
+
+    def __init__(self, config: JunctionConfig | None = None) -> None:
+        self.config = config if config is not None else JunctionConfig()
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the episode."""
+        self.state = "free"  # free | stop | go | committed | done
+        self.reason: str | None = None
+        self.waited = 0.0
+        self._since_check = 0
+
+    def near(self, env, s0: float) -> bool:
+        """Whether the ego at route arc length ``s0`` is close to or inside the zone."""
+        zone = getattr(env, "conflict_zone_s", None)
+        if zone is None:
+            return False
+        return zone[0] - self.config.decide_distance <= s0 <= zone[1]
+
+    def update(self, env, route, s0: float, v0: float, dt: float) -> float | None:
+        """Decide for this step; return the arc length the ego's centre must stop at, if any.
+
+        Parameters
+        ----------
+        env : highway_env.envs.common.abstract.AbstractEnv
+            The unwrapped environment.
+        route : sim.route.Route
+            The ego's route.
+        s0, v0 : float
+            The ego's route arc length [m] and speed [m/s].
+        dt : float
+            Policy period [s].
+
+        Returns
+        -------
+        float or None
+            The stop line, or ``None`` when the ego may drive on.
+        """
+        cfg = self.config
+        zone = getattr(env, "conflict_zone_s", None)
+        if zone is None or self.state == "done":
+            return None
+        if s0 > zone[1]:
+            self.state = "done"
+            return None
+        if self.state == "committed":
+            return None
+        if s0 < zone[0] - cfg.decide_distance:
+            self.state = "free"
+            return None
+        if s0 >= zone[0]:
+            self.state = "committed"  # inside without a decision (it started there)
+            return None
+        line = zone[0] - cfg.stop_margin
+        # deceleration that stops the centre just before the zone entry
+        needed = v0 * v0 / (2.0 * max(zone[0] - 0.25 - s0, 0.05))
+        if self.state == "stop" and v0 < 1.0:
+            self.waited += dt
+        self._since_check += 1
+        due = self.state == "free" or self._since_check >= cfg.check_every
+        if due:
+            self._since_check = 0
+            patient = cfg.patience_s < 0 or self.waited <= cfg.patience_s
+            # once going, only a collision stops it again: the copy's traffic is not the real
+            # one to the letter, and stopping half-way costs more than a tight gap
+            yielding = patient and (self.state != "go" or cfg.keep_scale > 0.0)
+            scale = cfg.keep_scale if self.state == "go" else 1.0
+            self.reason = simulate_go(env, route, s0, v0, cfg, scale, yielding=yielding)
+            go = self.reason is None
+            if go or needed > cfg.max_stop_decel:
+                self.state = "committed" if needed > cfg.commit_decel else "go"
+            else:
+                self.state = "stop"
+        elif self.state == "go" and needed > cfg.commit_decel:
+            self.state = "committed"
+        return line if self.state == "stop" else None
