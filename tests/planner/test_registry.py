@@ -1,0 +1,44 @@
+"""Named policies and their ablation variants."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from learned.policies import DEFAULT_CHECKPOINT
+from planner.registry import make_policy, parse_policy_name, policy_version
+
+
+def test_variant_settings_reach_the_planner(monkeypatch):
+    monkeypatch.delenv("HYDRANEXT_CHECKPOINT", raising=False)
+    name = "hydranext@tau=3,n=5,matching=release,proposals=ctrl,sampler=ddpm,steps=7"
+    policy = make_policy(name)
+    assert policy.name == name
+    assert policy.refinement.tau == 3 and policy.refinement.matching == "release"
+    assert policy.dp_config.num_proposals == 5
+    assert (policy.dp_config.sampler, policy.dp_config.inference_steps) == ("ddpm", 7)
+    assert policy.proposal_source == "ctrl"
+
+
+def test_learned_policies_are_versioned_by_the_checkpoint(monkeypatch):
+    monkeypatch.delenv("HYDRANEXT_CHECKPOINT", raising=False)
+    sha = json.loads((DEFAULT_CHECKPOINT / "config.json").read_text())["weights_sha256"]
+    assert policy_version("hydranext@tau=1") == policy_version("traj+pid") == sha
+    assert policy_version("expert") == ""
+
+
+@pytest.mark.parametrize(
+    "bad, match",
+    [
+        ("hydranext@tau=0", "tau must lie"),
+        ("hydranext@proposals=x", "proposal_source"),
+        ("hydranext@n", "bad variant setting"),
+        ("expert@tau=1", "only hydranext"),
+    ],
+)
+def test_bad_variants_are_named(bad, match, monkeypatch):
+    monkeypatch.delenv("HYDRANEXT_CHECKPOINT", raising=False)
+    with pytest.raises(ValueError, match=match):
+        parse_policy_name(bad)
+        make_policy(bad)
