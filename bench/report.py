@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from sim.evaluate import atomic_write_text
+from sim.files import atomic_write_text
 
 
 def emit(results: dict, table: str, json_path: str | None) -> dict:

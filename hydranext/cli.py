@@ -195,7 +195,7 @@ def _openloop(args: argparse.Namespace) -> int:
     report = openloop_report(model, arrays)
     print(format_report(report))
     if args.json:
-        from sim.evaluate import atomic_write_text
+        from sim.files import atomic_write_text
 
         atomic_write_text(Path(args.json), json.dumps(report, indent=2) + "\n")
     return 0

@@ -13,38 +13,18 @@ model expects, with the same shapes; every failure names the file and the mismat
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
-import tempfile
 from pathlib import Path
 
 import torch
 from safetensors.torch import load_file, save_file
 
+from sim.files import atomic_write, atomic_write_text, file_sha256
+
 FORMAT_VERSION = 1
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
-def _atomic(path: Path, write) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}-")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def save_checkpoint(directory: str | os.PathLike, state: dict[str, torch.Tensor], config: dict):
@@ -68,18 +48,12 @@ def save_checkpoint(directory: str | os.PathLike, state: dict[str, torch.Tensor]
     out.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().cpu().contiguous() for k, v in state.items()}
     weights = out / WEIGHTS_NAME
-    _atomic(weights, lambda tmp: save_file(tensors, tmp, metadata={"format": "pt"}))
+    atomic_write(weights, lambda tmp: save_file(tensors, tmp, metadata={"format": "pt"}))
     record = dict(config)
     record["format_version"] = FORMAT_VERSION
-    record["weights_sha256"] = _sha256(weights)
+    record["weights_sha256"] = file_sha256(weights)
     record["tensors"] = {k: list(v.shape) for k, v in sorted(tensors.items())}
-    text = json.dumps(record, indent=2, sort_keys=True) + "\n"
-
-    def write(tmp: str) -> None:
-        with open(tmp, "w") as handle:
-            handle.write(text)
-
-    _atomic(out / CONFIG_NAME, write)
+    atomic_write_text(out / CONFIG_NAME, json.dumps(record, indent=2, sort_keys=True) + "\n")
     return out
 
 
@@ -128,22 +102,18 @@ def load_checkpoint(directory: str | os.PathLike) -> tuple[dict[str, torch.Tenso
     weights = root / WEIGHTS_NAME
     if not weights.exists():
         raise ValueError(f"{weights}: missing checkpoint weights")
-    digest = _sha256(weights)
+    digest = file_sha256(weights)
     if digest != config.get("weights_sha256"):
         raise ValueError(
             f"{weights}: SHA-256 {digest[:12]}... does not match the config's "
             f"{str(config.get('weights_sha256'))[:12]}... (corrupt or modified weights)"
         )
     state = load_file(str(weights))
-    expected = config.get("tensors", {})
-    shapes = {k: list(v.shape) for k, v in state.items()}
+    expected = {k: tuple(v) for k, v in config.get("tensors", {}).items()}
+    shapes = {k: tuple(v.shape) for k, v in state.items()}
     if shapes != expected:
-        missing = sorted(set(expected) - set(shapes))
-        extra = sorted(set(shapes) - set(expected))
-        changed = sorted(k for k in set(shapes) & set(expected) if shapes[k] != expected[k])
         raise ValueError(
-            f"{weights}: tensors differ from {CONFIG_NAME} (missing {missing[:5]}, "
-            f"unexpected {extra[:5]}, reshaped {changed[:5]})"
+            f"{weights}: tensors differ from {CONFIG_NAME} ({_difference(expected, shapes)})"
         )
     return state, config
 
@@ -153,10 +123,15 @@ def check_state_matches(model: torch.nn.Module, state: dict[str, torch.Tensor], 
     own = {k: tuple(v.shape) for k, v in model.state_dict().items()}
     theirs = {k: tuple(v.shape) for k, v in state.items()}
     if own != theirs:
-        missing = sorted(set(own) - set(theirs))
-        extra = sorted(set(theirs) - set(own))
-        changed = sorted(k for k in set(own) & set(theirs) if own[k] != theirs[k])
         raise ValueError(
-            f"{where}: checkpoint does not fit the model its config describes (missing "
-            f"{missing[:5]}, unexpected {extra[:5]}, reshaped {changed[:5]})"
+            f"{where}: checkpoint does not fit the model its config describes "
+            f"({_difference(own, theirs)})"
         )
+
+
+def _difference(expected: dict[str, tuple], found: dict[str, tuple]) -> str:
+    """Describe how the tensor inventory ``found`` differs from ``expected`` (first 5 each)."""
+    missing = sorted(set(expected) - set(found))
+    extra = sorted(set(found) - set(expected))
+    changed = sorted(k for k in set(found) & set(expected) if found[k] != expected[k])
+    return f"missing {missing[:5]}, unexpected {extra[:5]}, reshaped {changed[:5]}"

@@ -19,8 +19,6 @@ import hashlib
 import json
 import math
 import os
-import tempfile
-from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -29,6 +27,7 @@ import numpy as np
 
 from learned.recorder import PerturbationConfig
 from learned.schema import SCHEMA_VERSION, sample_fields, validate_sample_arrays
+from sim.files import atomic_write, atomic_write_text, file_sha256
 
 MANIFEST = "manifest.json"
 CODE_VERSION = "hydranext-0.1.0"
@@ -111,36 +110,8 @@ class CollectConfig:
         )
 
 
-def file_sha256(path: Path) -> str:
-    """Return the SHA-256 hex digest of a file."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
-def _atomic_write_bytes(path: Path, writer: Callable[[str], None], suffix: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}-", suffix=suffix)
-    os.close(fd)
-    try:
-        writer(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def _write_json(path: Path, data: dict) -> None:
-    text = json.dumps(data, indent=2, sort_keys=True) + "\n"
-
-    def write(tmp: str) -> None:
-        with open(tmp, "w") as handle:
-            handle.write(text)
-
-    _atomic_write_bytes(path, write, ".json")
+    atomic_write_text(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
 
 
 def shard_name(index: int) -> str:
@@ -193,7 +164,7 @@ def collect_shard(config_json: dict, index: int, out_dir: str) -> dict:
         }
     validate_sample_arrays(merged, shard_name(index))
     path = Path(out_dir) / shard_name(index)
-    _atomic_write_bytes(path, lambda tmp: np.savez(tmp, **merged), ".npz")
+    atomic_write(path, lambda tmp: np.savez(tmp, **merged))
     return {
         "name": shard_name(index),
         "samples": int(merged["step"].shape[0]),

@@ -15,7 +15,6 @@ import dataclasses
 import json
 import math
 import os
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -29,6 +28,7 @@ from learned.dataset import LABEL_KEYS, TrainingSet, episode_split
 from learned.labels import LabelConfig
 from learned.losses import LossWeights, control_loss, diffusion_loss, trajectory_loss
 from learned.model import HydraModel, ModelConfig
+from sim.files import atomic_write
 
 
 @dataclass(frozen=True)
@@ -128,18 +128,6 @@ def lr_factor(step: int, warmup: int, total: int) -> float:
     return 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
 
 
-def _atomic_torch_save(obj, path: Path) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}-")
-    os.close(fd)
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def vocabulary_and_labels(
     arrays: dict, config: TrainConfig, cache_dir: Path, data_hash: str, progress: bool = True
 ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
@@ -170,11 +158,8 @@ def vocabulary_and_labels(
         rates = ", ".join(f"{k} {labels[k].mean():.2f}" for k in LABEL_KEYS)
         took = time.perf_counter() - start
         print(f"labels: {arrays['step'].shape[0]} samples in {took:.1f} s ({rates})")
-    cache_dir.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=cache_dir, suffix=".npz")
-    os.close(fd)
-    np.savez(tmp, anchors=anchors, **{k: labels[k].astype(np.float16) for k in LABEL_KEYS})
-    os.replace(tmp, path)
+    halves = {k: labels[k].astype(np.float16) for k in LABEL_KEYS}
+    atomic_write(path, lambda tmp: np.savez(tmp, anchors=anchors, **halves))
     return anchors, labels
 
 
@@ -312,18 +297,16 @@ def train(
                     {"step": step, "split": "val", "lr": schedule.get_last_lr()[0]} | val_metrics
                 )
             if step % cfg.checkpoint_every == 0 and step < cfg.steps:
-                _atomic_torch_save(
-                    {
-                        "run_key": run_key,
-                        "step": step,
-                        "model": model.state_dict(),
-                        "ema": ema.state_dict(),
-                        "optimizer": optimizer.state_dict(),
-                        "schedule": schedule.state_dict(),
-                        "generator": generator.get_state(),
-                    },
-                    state_path,
-                )
+                snapshot = {
+                    "run_key": run_key,
+                    "step": step,
+                    "model": model.state_dict(),
+                    "ema": ema.state_dict(),
+                    "optimizer": optimizer.state_dict(),
+                    "schedule": schedule.state_dict(),
+                    "generator": generator.get_state(),
+                }
+                atomic_write(state_path, lambda tmp, snap=snapshot: torch.save(snap, tmp))
             if bar is not None:
                 bar.update(1)
     finally:

@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from collections.abc import Callable, Iterable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
@@ -28,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sim.files import atomic_write, atomic_write_text
 from sim.metrics import EpisodeMetrics, aggregate
 
 
@@ -47,15 +46,6 @@ class Job:
     def key(self) -> str:
         """Return a file-name-safe identifier."""
         return f"{self.scenario_id.replace('/', '_')}__{self.seed}"
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file and a rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as handle:
-        handle.write(text)
-    os.replace(tmp, path)
 
 
 def _json_default(value):
@@ -150,12 +140,7 @@ def run_job(job: Job, out_dir: str | None) -> dict:
     record["policy_version"] = job.version
     if cache is not None:
         arrays = result.trace.to_arrays()
-        npz = cache.with_suffix(".npz")
-        npz.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=npz.parent, suffix=".npz")
-        os.close(fd)
-        np.savez_compressed(tmp, **arrays)
-        os.replace(tmp, npz)
+        atomic_write(cache.with_suffix(".npz"), lambda tmp: np.savez_compressed(tmp, **arrays))
         if job.video and result.frames:
             from sim.video import write_video
 

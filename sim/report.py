@@ -42,7 +42,7 @@ def _plot_abilities(results: dict, path: Path) -> None:
 
 def write_report(out_dir: Path, results: dict, episodes: list[dict], table: str) -> None:
     """Write ``report.md`` and ``plots/abilities.png`` under ``out_dir``."""
-    from sim.evaluate import atomic_write_text
+    from sim.files import atomic_write_text
 
     out_dir = Path(out_dir)
     _plot_abilities(results, out_dir / "plots" / "abilities.png")

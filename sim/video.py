@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -16,16 +14,12 @@ def write_video(frames: list[np.ndarray], path: Path, fps: int = 10) -> Path:
     """
     import imageio.v3 as iio
 
+    from sim.files import atomic_write
+
     if not frames:
         raise ValueError("no frames to write")
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=path.suffix)
-    os.close(fd)
     stack = np.stack([np.asarray(f, dtype=np.uint8) for f in frames])
     if path.suffix == ".gif":
-        iio.imwrite(tmp, stack, duration=1000 / fps, loop=0)
-    else:
-        iio.imwrite(tmp, stack, fps=fps)
-    os.replace(tmp, path)
-    return path
+        return atomic_write(path, lambda tmp: iio.imwrite(tmp, stack, duration=1000 / fps, loop=0))
+    return atomic_write(path, lambda tmp: iio.imwrite(tmp, stack, fps=fps))
