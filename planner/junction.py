@@ -35,6 +35,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sim.infractions import priority_vehicles
+
 
 @dataclass(frozen=True)
 class JunctionConfig:
@@ -46,6 +48,9 @@ class JunctionConfig:
         The failure-to-give-way test: a priority vehicle braking harder than ``yield_decel``
         [m/s^2] with the ego less than ``reach`` [m] ahead of it and within ``band`` [m] of
         its heading line (``sim.infractions``: 25, 3.5, 3).
+    yield_min_speed : float
+        Only a priority vehicle moving at least this fast [m/s] can brake for the ego
+        (``sim.infractions``: 0.5).
     reach_margin, band_margin, decel_margin : float
         Added to ``reach`` and ``band``, subtracted from ``yield_decel``.
     keep_scale : float
@@ -77,6 +82,7 @@ class JunctionConfig:
     reach: float = 25.0
     band: float = 3.5
     yield_decel: float = 3.0
+    yield_min_speed: float = 0.5
     reach_margin: float = 3.0
     band_margin: float = 0.5
     decel_margin: float = 0.5
@@ -91,22 +97,6 @@ class JunctionConfig:
     max_stop_decel: float = 4.0
     patience_s: float = 8.0
     radius: float = 120.0
-
-
-def priority_vehicles(road, ego, route, zone: tuple[float, float]) -> list:
-    """Vehicles whose lane outranks the lowest-priority lane of the route in ``zone``."""
-    network = road.network
-    lowest = math.inf
-    for index in route.lane_indices:
-        lane = network.get_lane(index)
-        start = route.s_of_lane(index, 0.0)
-        if start <= zone[1] and start + lane.length >= zone[0]:
-            lowest = min(lowest, getattr(lane, "priority", 0))
-    return [
-        v
-        for v in road.vehicles
-        if v is not ego and v.lane is not None and getattr(v.lane, "priority", 0) > lowest
-    ]
 
 
 def _steering_for(curvature: float, wheelbase: float) -> float:
@@ -209,7 +199,7 @@ def simulate_go(
         inside = zone[0] <= s <= zone[1]
         if yielding and inside:
             for other in road.vehicles:
-                if id(other) not in watched or id(other) not in prev:
+                if id(other) not in watched or prev.get(id(other), 0.0) < cfg.yield_min_speed:
                     continue
                 if (prev[id(other)] - float(other.speed)) / dt <= threshold:
                     continue

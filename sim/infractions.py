@@ -9,6 +9,47 @@ import numpy as np
 from sim.metrics import Infraction
 
 
+def priority_vehicles(road, ego, route, zone: tuple[float, float]) -> list:
+    """Vehicles whose lane outranks the lowest-priority lane of the route in ``zone``.
+
+    A vehicle on one of the route's own lanes is going the ego's way (a follower on the
+    ego's approach, which outranks the turn the ego is about to take, brakes because the ego
+    waits, not because the ego took its right of way), so it is never a priority vehicle.
+
+    Parameters
+    ----------
+    road : highway_env.road.road.Road
+        The road with its vehicles.
+    ego : highway_env.vehicle.kinematics.Vehicle
+        The ego vehicle (never a priority vehicle).
+    route : sim.route.Route
+        The ego's route.
+    zone : (float, float)
+        Route arc lengths of the conflict zone [m].
+
+    Returns
+    -------
+    list
+        The vehicles the ego must give way to, in ``road.vehicles`` order.
+    """
+    network = road.network
+    lowest = math.inf
+    own_lanes = set(route.lane_indices)
+    for index in route.lane_indices:
+        lane = network.get_lane(index)
+        start = route.s_of_lane(index, 0.0)
+        if start <= zone[1] and start + lane.length >= zone[0]:
+            lowest = min(lowest, getattr(lane, "priority", 0))
+    return [
+        v
+        for v in road.vehicles
+        if v is not ego
+        and v.lane is not None
+        and v.lane_index not in own_lanes
+        and getattr(v.lane, "priority", 0) > lowest
+    ]
+
+
 class InfractionMonitor:
     """Watch one episode and record each infraction once.
 
@@ -27,6 +68,15 @@ class InfractionMonitor:
     yield_decel : float
         A priority vehicle braking harder than this [m/s^2] with the ego ahead of it in the
         conflict zone means the ego failed to give way.
+    yield_min_speed : float
+        Only a vehicle that was moving at least this fast [m/s] can brake for the ego.
+
+    Notes
+    -----
+    A priority vehicle is one on a lane that outranks the route's lanes in the conflict zone
+    (:func:`priority_vehicles`), and stays one for the episode once seen there (a car that has
+    crossed into the junction's lower-priority lanes still had the right of way). The ego's own
+    followers, which brake because the ego waits for a gap, are not priority vehicles.
     """
 
     def __init__(
@@ -37,6 +87,7 @@ class InfractionMonitor:
         speeding_tolerance: float = 0.1,
         speeding_time_s: float = 1.0,
         yield_decel: float = 3.0,
+        yield_min_speed: float = 0.5,
     ) -> None:
         self.spec = spec
         self.dt = dt
@@ -44,6 +95,8 @@ class InfractionMonitor:
         self.speeding_tolerance = speeding_tolerance
         self.speeding_time_s = speeding_time_s
         self.yield_decel = yield_decel
+        self.yield_min_speed = yield_min_speed
+        self._priority_ids: set[int] = set()
         self.infractions: list[Infraction] = []
         self._offroad_time = 0.0
         self._offroad_recorded = False
@@ -92,10 +145,19 @@ class InfractionMonitor:
 
     def _check_yield(self, env, ego, route_s: float, time: float) -> None:
         zone = getattr(env, "conflict_zone_s", None)
-        if zone is None or not zone[0] <= route_s <= zone[1]:
+        if zone is None:
+            return
+        route = getattr(env, "route", None)
+        if route is not None:
+            self._priority_ids.update(id(v) for v in priority_vehicles(env.road, ego, route, zone))
+        if not zone[0] <= route_s <= zone[1]:
             return
         for v in env.road.vehicles:
             if v is ego or id(v) not in self._prev_speeds:
+                continue
+            if route is not None and id(v) not in self._priority_ids:
+                continue
+            if self._prev_speeds[id(v)] < self.yield_min_speed:
                 continue
             decel = (self._prev_speeds[id(v)] - float(v.speed)) / self.dt
             if decel <= self.yield_decel:

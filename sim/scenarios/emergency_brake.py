@@ -6,10 +6,8 @@ in the left lane, so that swerving is not a free way out.
 
 from __future__ import annotations
 
-from highway_env.vehicle.behavior import IDMVehicle
-
 from sim.scenarios.straight import StraightRoadScenario, uniform
-from sim.scenarios.vehicles import ScriptedVehicle, StoppedVehicle
+from sim.scenarios.vehicles import ScriptedVehicle, StoppedVehicle, TrafficVehicle
 
 _HALF_LENGTHS = 5.0  # centre-to-centre distance of two cars touching bumpers [m]
 
@@ -73,7 +71,7 @@ class BrakeCutInEnv(StraightRoadScenario):
             0, uniform(self, -80.0, -40.0), 330.0, (25.0, 45.0), (21.0, 24.0), keep_clear
         )
         ahead_speed = uniform(self, 24.0, 25.0)
-        self.place(IDMVehicle, 1, ego_x + 90.0, ahead_speed, target_speed=ahead_speed)
+        self.place(TrafficVehicle, 1, ego_x + 90.0, ahead_speed, target_speed=ahead_speed)
 
 
 class BrakeRevealEnv(StraightRoadScenario):

@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 from highway_env.envs.roundabout_env import RoundaboutEnv
-from highway_env.vehicle.behavior import IDMVehicle
 
 from sim.route import Route, lanes_along_path
 from sim.scenarios.base import ScenarioEnv
 from sim.scenarios.junction import Arrival, IntersectionScenario
-from sim.scenarios.vehicles import plan_route
+from sim.scenarios.vehicles import TrafficVehicle, plan_route
 
 RING_NODES = ("se", "ex", "ee", "nx", "ne", "wx", "we", "sx")
 """The roundabout's ring nodes, in driving order."""
@@ -88,7 +87,7 @@ class RoundaboutEntryEnv(ScenarioEnv, RoundaboutEnv):
             if self.np_random.uniform() < 0.15:
                 lane_index = (lane_index[0], lane_index[1], 0)
             speed = float(self.np_random.uniform(8.0, 10.0))
-            vehicle = IDMVehicle.make_on_lane(self.road, lane_index, longitudinal, speed)
+            vehicle = TrafficVehicle.make_on_lane(self.road, lane_index, longitudinal, speed)
             vehicle.target_speed = RING_SPEED_LIMIT
             plan_route(vehicle, exits[int(self.np_random.integers(len(exits)))])
             vehicle.randomize_behavior()
@@ -96,7 +95,7 @@ class RoundaboutEntryEnv(ScenarioEnv, RoundaboutEnv):
             upstream += float(self.np_random.uniform(12.0, 28.0))
 
     def _on_simulation_step(self, dt: float) -> None:
-        def leaving(vehicle: IDMVehicle) -> bool:
+        def leaving(vehicle: TrafficVehicle) -> bool:
             _from, _to, _ = vehicle.lane_index
             if not _to.endswith("r") or _from.endswith("r"):
                 return False

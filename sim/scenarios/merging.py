@@ -8,11 +8,10 @@ on-ramp (``j -> k`` straight, ``k -> b`` converging) that becomes an acceleratio
 from __future__ import annotations
 
 from highway_env.envs.merge_env import MergeGenericEnv
-from highway_env.vehicle.behavior import IDMVehicle
 
 from sim.route import LaneIndex, Route
 from sim.scenarios.base import ScenarioEnv
-from sim.scenarios.vehicles import ScriptedVehicle
+from sim.scenarios.vehicles import ScriptedVehicle, TrafficVehicle
 
 SPEED_LIMIT = 25.0
 """Speed limit of every lane [m/s]."""
@@ -45,8 +44,13 @@ class _MergeScenario(ScenarioEnv, MergeGenericEnv):
             lane.speed_limit = SPEED_LIMIT
 
     def _place(
-        self, lane_index: LaneIndex, x: float, speed: float, vehicle_class: type = IDMVehicle, **kw
-    ) -> IDMVehicle:
+        self,
+        lane_index: LaneIndex,
+        x: float,
+        speed: float,
+        vehicle_class: type = TrafficVehicle,
+        **kw,
+    ) -> TrafficVehicle:
         lane = self.road.network.get_lane(lane_index)
         longitudinal, _ = lane.local_coordinates((x, lane.position(0.0, 0.0)[1]))
         vehicle = vehicle_class(

@@ -7,10 +7,8 @@ change to the left lane, pass, and change back.
 
 from __future__ import annotations
 
-from highway_env.vehicle.behavior import IDMVehicle
-
 from sim.scenarios.straight import StraightRoadScenario, uniform
-from sim.scenarios.vehicles import HAZARD_COLOR, StoppedVehicle
+from sim.scenarios.vehicles import HAZARD_COLOR, StoppedVehicle, TrafficVehicle
 
 
 class OvertakeStalledEnv(StraightRoadScenario):
@@ -38,7 +36,11 @@ class OvertakeSlowEnv(StraightRoadScenario):
         self.add_ego_at(ego_x, uniform(self, 20.0, 23.0))
         slow_speed = uniform(self, 9.0, 12.0)
         slow = self.place(
-            IDMVehicle, 1, ego_x + uniform(self, 45.0, 70.0), slow_speed, target_speed=slow_speed
+            TrafficVehicle,
+            1,
+            ego_x + uniform(self, 45.0, 70.0),
+            slow_speed,
+            target_speed=slow_speed,
         )
         slow.enable_lane_change = False
         slow.color = HAZARD_COLOR

@@ -6,7 +6,11 @@ of a merge ramp (id 0) continues, for that search, into lane 0 of the main road 
 lane) instead of the acceleration lane it physically joins, so a ramp vehicle brakes for
 traffic two lanes away and ignores what is in front of it. Here every connection goes to the
 lane of each adjacent road whose end point is nearest (within ``MAX_JOIN_GAP``), which is the
-same lane as highway-env's wherever the lane counts agree.
+same lane as highway-env's wherever the lane counts agree. A lane only joins one that carries
+on in its direction (headings within ``MAX_JOIN_TURN``): at an intersection the outgoing lane of an
+arm ends within a lane width of the start of the same arm's incoming lane, and pairing those
+two would make a car leaving the junction see the cars arriving on the other side of the road as
+its leaders (it brakes for them, stops and, with highway-env's negative speed floor, reverses).
 """
 
 from __future__ import annotations
@@ -20,6 +24,25 @@ from highway_env.vehicle.objects import Landmark
 MAX_JOIN_GAP = 8.0
 """Largest distance between a lane's end and the next lane's start to count as joined [m]."""
 
+MAX_JOIN_TURN = np.pi / 3
+"""Largest heading change between a lane's end and the next lane's start to count as joined."""
+
+
+def _turn(heading_a: float, heading_b: float) -> float:
+    """Absolute heading change from ``heading_a`` to ``heading_b``, wrapped to [0, pi]."""
+    return abs((heading_b - heading_a + np.pi) % (2.0 * np.pi) - np.pi)
+
+
+def _nearest_joined(lanes: list[AbstractLane], point: np.ndarray, heading: float, at_end: bool):
+    """Return the lane of ``lanes`` starting (or ending) nearest ``point`` that turns little."""
+    best, best_gap = None, MAX_JOIN_GAP
+    for candidate in lanes:
+        s = candidate.length if at_end else 0.0
+        gap = float(np.linalg.norm(candidate.position(s, 0.0) - point))
+        if gap <= best_gap and _turn(heading, float(candidate.heading_at(s))) <= MAX_JOIN_TURN:
+            best, best_gap = candidate, gap
+    return best
+
 
 def connected_lanes(
     network: RoadNetwork, lane_index: LaneIndex
@@ -31,24 +54,21 @@ def connected_lanes(
     list of (AbstractLane, float)
         The lane itself (offset 0), the nearest lane of every road leaving its end node
         (offset: this lane's length) and of every road entering its start node (offset: minus
-        that lane's length), each only if its end lies within ``MAX_JOIN_GAP``.
+        that lane's length), each only if its end lies within ``MAX_JOIN_GAP`` and its heading
+        there within ``MAX_JOIN_TURN`` of this lane's.
     """
     _from, _to, _id = lane_index
     lane = network.get_lane(lane_index)
     start, end = lane.position(0.0, 0.0), lane.position(lane.length, 0.0)
+    start_heading, end_heading = float(lane.heading_at(0.0)), float(lane.heading_at(lane.length))
     result: list[tuple[AbstractLane, float]] = [(lane, 0.0)]
     for next_lanes in network.graph.get(_to, {}).values():
-        gaps = [np.linalg.norm(candidate.position(0.0, 0.0) - end) for candidate in next_lanes]
-        if gaps and min(gaps) <= MAX_JOIN_GAP:
-            result.append((next_lanes[int(np.argmin(gaps))], float(lane.length)))
+        following = _nearest_joined(next_lanes, end, end_heading, at_end=False)
+        if following is not None:
+            result.append((following, float(lane.length)))
     for to_dict in network.graph.values():
-        previous_lanes = to_dict.get(_from, [])
-        gaps = [
-            np.linalg.norm(candidate.position(candidate.length, 0.0) - start)
-            for candidate in previous_lanes
-        ]
-        if gaps and min(gaps) <= MAX_JOIN_GAP:
-            previous = previous_lanes[int(np.argmin(gaps))]
+        previous = _nearest_joined(to_dict.get(_from, []), start, start_heading, at_end=True)
+        if previous is not None:
             result.append((previous, -float(previous.length)))
     return result
 

@@ -10,11 +10,11 @@ from __future__ import annotations
 from typing import ClassVar
 
 from highway_env.road.road import Road, RoadNetwork
-from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
 from sim.route import LaneIndex, Route
 from sim.scenarios.base import ScenarioEnv
+from sim.scenarios.vehicles import TrafficVehicle
 
 
 class StraightRoadScenario(ScenarioEnv):
@@ -121,7 +121,7 @@ class StraightRoadScenario(ScenarioEnv):
         speed: tuple[float, float],
         keep_clear: tuple[tuple[float, float], ...] = (),
         lane_change: bool = False,
-    ) -> list[IDMVehicle]:
+    ) -> list[TrafficVehicle]:
         """Fill a lane with IDM traffic from ``x_start`` to ``x_end``.
 
         Parameters
@@ -141,14 +141,14 @@ class StraightRoadScenario(ScenarioEnv):
 
         Returns
         -------
-        list of IDMVehicle
+        list of TrafficVehicle
         """
         vehicles = []
         x = x_start + self.np_random.uniform(0.0, gap[0])
         while x <= x_end:
             v = float(self.np_random.uniform(*speed))
             if not any(low <= x <= high for low, high in keep_clear):
-                vehicle = self.place(IDMVehicle, lane_id, x, v, target_speed=v)
+                vehicle = self.place(TrafficVehicle, lane_id, x, v, target_speed=v)
                 vehicle.enable_lane_change = lane_change
                 vehicle.randomize_behavior()
                 vehicles.append(vehicle)

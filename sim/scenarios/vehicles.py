@@ -105,7 +105,22 @@ class StoppedVehicle(Vehicle):
         return _constant_steering_prediction(self, times)
 
 
-class ScriptedVehicle(IDMVehicle):
+class TrafficVehicle(IDMVehicle):
+    """highway-env's IDM/MOBIL car that never drives backwards.
+
+    ``Vehicle.MIN_SPEED`` is -40 m/s: an IDM car squeezed behind a close leader brakes through
+    zero and reverses, which no traffic participant does. Its speed is floored at zero after
+    every step, so a stopped car stays where it stopped.
+    """
+
+    def step(self, dt: float) -> None:
+        """Advance the vehicle; a speed below zero becomes zero."""
+        super().step(dt)
+        if self.speed < 0.0:
+            self.speed = 0.0
+
+
+class ScriptedVehicle(TrafficVehicle):
     """An IDM vehicle (MOBIL off) with scripted manoeuvres.
 
     Parameters
@@ -225,7 +240,7 @@ class ScriptedVehicle(IDMVehicle):
         super().step(dt)
 
 
-class IntersectionIDMVehicle(IDMVehicle):
+class IntersectionIDMVehicle(TrafficVehicle):
     """IDM traffic with the parameters highway-env's intersection uses, on a subclass.
 
     ``IntersectionEnv._make_vehicles`` writes ``DISTANCE_WANTED = 7``, ``COMFORT_ACC_MAX = 6``

@@ -6,8 +6,9 @@ import pytest
 from dynamics import ActuationMap, VehicleParams
 from planner.expert import ExpertPolicy
 from planner.forecast import forecast_agents, merge_lane
-from planner.junction import GapAcceptance, JunctionConfig, priority_vehicles, simulate_go
+from planner.junction import GapAcceptance, JunctionConfig, simulate_go
 from planner.policy import EpisodeContext
+from sim.infractions import priority_vehicles
 from sim.observation import ObservationBuilder
 from sim.scenarios import make_env
 from sim.scenarios.junction import Arrival

@@ -298,3 +298,82 @@ def test_routes_with_fewer_lanes_ahead_can_be_predicted():
         RegulatedRoad.is_conflict_possible(stock, ours)
     assert RegulatedRoad.is_conflict_possible(ours, ours)  # a vehicle conflicts with itself
     env.close()
+
+
+@pytest.mark.parametrize("scenario_id", ["giveway-left-turn-v0", "giveway-roundabout-v0"])
+def test_lane_joins_never_turn_back(scenario_id):
+    """An arm's outgoing lane ends a lane width from the start of its incoming lane."""
+    from sim.scenarios.roads import MAX_JOIN_TURN, connected_lanes
+
+    env = make_env(scenario_id)
+    env.reset(seed=0)
+    network = env.unwrapped.road.network
+    for _from, to_dict in network.graph.items():
+        for _to, lanes in to_dict.items():
+            for lane_id, lane in enumerate(lanes):
+                joined = connected_lanes(network, (_from, _to, lane_id))[1:]
+                for other, offset in joined:
+                    s_this = lane.length if offset > 0 else 0.0
+                    s_other = 0.0 if offset > 0 else other.length
+                    turn = abs(
+                        (other.heading_at(s_other) - lane.heading_at(s_this) + np.pi) % (2 * np.pi)
+                        - np.pi
+                    )
+                    assert turn <= MAX_JOIN_TURN + 1e-9, ((_from, _to, lane_id), turn)
+    if scenario_id == "giveway-left-turn-v0":
+        for arm in range(4):
+            outgoing = (f"il{arm}", f"o{arm}", 0)
+            incoming = network.get_lane((f"o{arm}", f"ir{arm}", 0))
+            joined = [lane for lane, _ in connected_lanes(network, outgoing)]
+            assert incoming not in joined
+    env.close()
+
+
+def test_a_car_leaving_the_junction_does_not_brake_for_oncoming_traffic():
+    """Before the heading check, the incoming lane of the same arm counted as the next lane."""
+    env = make_env("giveway-left-turn-v0")
+    env.reset(seed=0)
+    road = env.unwrapped.road
+    network = road.network
+    outgoing = network.get_lane(("il0", "o0", 0))
+    incoming = network.get_lane(("o0", "ir0", 0))
+    leaving = IDMVehicle(road, outgoing.position(outgoing.length - 12.0, 0.0), 0.0, 10.0)
+    leaving.heading = outgoing.heading_at(outgoing.length - 12.0)
+    arriving = Vehicle(road, incoming.position(6.0, 0.0), incoming.heading_at(6.0), 8.0)
+    road.vehicles = [leaving, arriving]
+    for vehicle in road.vehicles:
+        vehicle.on_state_update()
+    front, _ = road.neighbour_vehicles(leaving, ("il0", "o0", 0))
+    assert front is None
+    env.close()
+
+
+def test_traffic_never_drives_backwards():
+    """highway-env's speed floor is -40 m/s; a squeezed IDM car would reverse."""
+    from sim.scenarios.vehicles import TrafficVehicle
+
+    env = make_env("brake-lead-v0")
+    env.reset(seed=0)
+    core = env.unwrapped
+    road = core.road
+    lane = road.network.get_lane(core.lane_at(1, 100.0)[0])
+    # creeping up to a standing car with a 1 m bumper gap: IDM wants its 5 m back
+    blocker = Vehicle(road, lane.position(206.0, 0.0), 0.0, 0.0)
+    squeezed = TrafficVehicle(road, lane.position(200.0, 0.0), 0.0, 1.0)
+    stock = IDMVehicle(road, lane.position(100.0, 0.0), 0.0, 1.0)
+    stock_blocker = Vehicle(road, lane.position(106.0, 0.0), 0.0, 0.0)
+    road.vehicles = [blocker, squeezed, stock, stock_blocker]
+    for vehicle in road.vehicles:
+        vehicle.on_state_update()
+    start = squeezed.position[0]
+    speeds, stock_speeds = [], []
+    for _ in range(30):
+        for vehicle in (squeezed, stock):
+            vehicle.act()
+            vehicle.step(0.1)
+        speeds.append(squeezed.speed)
+        stock_speeds.append(stock.speed)
+    assert min(stock_speeds) < -1.0  # the defect, on highway-env's own class
+    assert min(speeds) >= 0.0
+    assert squeezed.position[0] >= start
+    env.close()
