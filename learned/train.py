@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as nnf
 
 from learned.checkpoint import check_state_matches, load_checkpoint, save_checkpoint
 from learned.collect import CODE_VERSION
@@ -28,6 +29,7 @@ from learned.dataset import LABEL_KEYS, TrainingSet, episode_split
 from learned.labels import LabelConfig
 from learned.losses import LossWeights, control_loss, diffusion_loss, trajectory_loss
 from learned.model import HydraModel, ModelConfig
+from learned.pi_traj import ScoreWeights
 from sim.files import atomic_write
 
 
@@ -100,8 +102,16 @@ class TrainConfig:
             "threads",
         ):
             value = getattr(self, name)
-            if not (isinstance(value, int) and value >= 1):
+            if isinstance(value, bool) or not (isinstance(value, int) and value >= 1):
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        for name in ("warmup_steps", "seed"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not (isinstance(value, int) and value >= 0):
+                raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
+        for name in ("lr", "weight_decay", "ema_decay", "val_fraction"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ValueError(f"{name} must be a real number, got {value!r}")
         if self.traj_batch_size > self.batch_size:
             raise ValueError(
                 f"traj_batch_size {self.traj_batch_size} exceeds batch_size {self.batch_size}"
@@ -313,11 +323,17 @@ def train(
         if bar is not None:
             bar.close()
     model.pi_dp.load_state_dict(ema.module.state_dict())
-    calibration = {}
+    calibration, score_calibration = {}, {}
     if val_set is not None:
         calibration = calibrate_brake_threshold(model, val_set)
         ctrl_cfg = dataclasses.replace(model_cfg.ctrl, brake_threshold=calibration["threshold"])
         model_cfg = dataclasses.replace(model_cfg, ctrl=ctrl_cfg)
+        if val_set.has_labels:
+            score_calibration = calibrate_score_weights(model, val_set)
+            weights = ScoreWeights(**score_calibration["weights"])
+            traj_cfg = dataclasses.replace(model_cfg.traj, score=weights)
+            model_cfg = dataclasses.replace(model_cfg, traj=traj_cfg)
+            model.pi_traj.cfg = traj_cfg
     record = {
         "code_version": CODE_VERSION,
         "model": model_cfg.to_json(),
@@ -334,6 +350,7 @@ def train(
         },
         "validation": val_metrics,
         "brake_calibration": calibration,
+        "score_calibration": score_calibration,
         "parameters": int(sum(p.numel() for p in model.parameters())),
     }
     save_checkpoint(out, model.state_dict(), record)
@@ -380,6 +397,74 @@ def calibrate_brake_threshold(model: HydraModel, data: TrainingSet) -> dict:
     best["braking_samples"] = int(y.sum())
     model.train()
     return best
+
+
+SCORE_WEIGHT_GRID = (0.1, 0.3, 1.0, 3.0)
+"""Values tried for each metric head's weight (the imitation weight stays at 0.5)."""
+
+
+@torch.no_grad()
+def calibrate_score_weights(model: HydraModel, data: TrainingSet) -> dict:
+    """Pick pi_traj's inference-score weights on held-out episodes.
+
+    The rule: with the imitation weight at the release's 0.5, every combination of
+    ``SCORE_WEIGHT_GRID`` for the three metric heads is scored by the fraction of validation
+    samples whose selected anchor passes all three metric labels (no collision, lane keeping,
+    progress: the per-anchor labels computed from the logged futures); the best combination
+    wins, ties going to the smaller L2 distance to the expert's trajectory. The release's
+    weights (0.1 each) are one of the candidates, so calibration never scores worse than them
+    on the validation set.
+
+    Returns
+    -------
+    dict
+        ``weights`` (a ``ScoreWeights`` as a dict), its ``pass_rate`` and ``l2``, and the
+        ``release`` weights' ``pass_rate`` and ``l2`` for comparison.
+    """
+    import itertools
+
+    model.eval()
+    outputs: dict[str, list[torch.Tensor]] = {k: [] for k in ("imitation", *LABEL_KEYS)}
+    n = len(data)
+    for start in range(0, n, 256):
+        batch = data.batch(torch.arange(start, min(n, start + 256)))
+        out = model.pi_traj(*model.encoder(batch))
+        for key in outputs:
+            outputs[key].append(out[key])
+    logits = {k: torch.cat(v) for k, v in outputs.items()}
+    log_imitation = torch.log_softmax(logits["imitation"], dim=-1)
+    log_metric = {k: nnf.logsigmoid(logits[k]) for k in LABEL_KEYS}
+    passed = torch.ones_like(log_imitation)
+    for key in LABEL_KEYS:
+        passed = passed * (data.tensors[key] > 0.5).float()
+    anchors = model.pi_traj.anchors  # (V, 6, 2)
+    gt = data.tensors["traj"][..., :2]  # (S, 6, 2): positions, without the heading
+    rows = torch.arange(n)
+
+    def evaluate(weights: tuple[float, float, float]) -> tuple[float, float]:
+        score = 0.5 * log_imitation
+        for w, key in zip(weights, LABEL_KEYS, strict=True):
+            score = score + w * log_metric[key]
+        chosen = score.argmax(dim=-1)
+        pass_rate = float(passed[rows, chosen].mean())
+        l2 = float(torch.linalg.norm(anchors[chosen] - gt, dim=-1).mean())
+        return pass_rate, l2
+
+    release = evaluate((0.1, 0.1, 0.1))
+    best_weights, best = (0.1, 0.1, 0.1), release
+    for weights in itertools.product(SCORE_WEIGHT_GRID, repeat=3):
+        result = evaluate(weights)
+        if result[0] > best[0] + 1e-9 or (abs(result[0] - best[0]) <= 1e-9 and result[1] < best[1]):
+            best_weights, best = weights, result
+    model.train()
+    chosen_weights = ScoreWeights(0.5, *best_weights)
+    return {
+        "weights": asdict(chosen_weights),
+        "pass_rate": best[0],
+        "l2": best[1],
+        "release": {"pass_rate": release[0], "l2": release[1]},
+        "samples": n,
+    }
 
 
 def _json_config(cfg: TrainConfig) -> dict:

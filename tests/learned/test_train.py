@@ -219,3 +219,33 @@ def test_brake_threshold_is_calibrated_on_validation(checkpoint):
     calibration = record["brake_calibration"]
     assert record["model"]["ctrl"]["brake_threshold"] == calibration["threshold"]
     assert 0.0 < calibration["threshold"] < 1.0
+
+
+def test_score_weights_are_calibrated_on_validation(checkpoint, collection):
+    _, record = load_checkpoint(checkpoint)
+    calibration = record["score_calibration"]
+    assert record["model"]["traj"]["score"] == calibration["weights"]
+    assert calibration["pass_rate"] >= calibration["release"]["pass_rate"]
+    model, _ = load_model(checkpoint)
+    assert model.pi_traj.cfg.score.no_collision == calibration["weights"]["no_collision"]
+
+
+def test_score_calibration_matches_a_direct_count(checkpoint, collection):
+    """The pass rate of the chosen weights, recounted sample by sample with ``select``."""
+    from learned.pi_traj import ScoreWeights
+
+    data_dir, _ = collection
+    model, _ = load_model(checkpoint)
+    arrays = load_collection(data_dir)[0]
+    labels = {k: np.ones((arrays["step"].shape[0], 16), dtype=np.float32) for k in LABEL_KEYS}
+    labels["no_collision"][:, ::2] = 0.0  # every even anchor collides
+    data = TrainingSet(arrays, labels)
+    result = train_mod.calibrate_score_weights(model, data)
+    weights = ScoreWeights(**result["weights"])
+    passed = 0
+    for i in range(len(data)):
+        batch = data.batch(torch.tensor([i]))
+        index, _ = model.pi_traj.select(model.pi_traj(*model.encoder(batch)), weights)
+        passed += int(index.item()) % 2 == 1
+    assert result["pass_rate"] == pytest.approx(passed / len(data))
+    assert result["pass_rate"] >= result["release"]["pass_rate"]
