@@ -25,6 +25,7 @@ lint: $(STAMP)
 
 test: lint
 	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest -q
+	HYDRANEXT_NOTEBOOK_MODE=small OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest -q --nbmake --nbmake-timeout=600 notebooks
 
 bench: $(STAMP)
 	OPENBLAS_NUM_THREADS=1 $(BIN)/hydranext bench trackers --json runs/bench_trackers.json

@@ -112,8 +112,19 @@ class PIDConfig:
 
     def __post_init__(self) -> None:
         for name, value in self.__dict__.items():
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ValueError(f"{name} must be a number, got {value!r}")
             if not math.isfinite(value):
                 raise ValueError(f"{name} must be finite, got {value!r}")
+        for name in ("turn_kp", "turn_ki", "turn_kd", "speed_kp", "speed_ki", "speed_kd"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be non-negative, got {getattr(self, name)!r}")
+        for name in ("turn_window", "speed_window", "num_waypoints"):
+            if not isinstance(getattr(self, name), int):
+                raise ValueError(f"{name} must be an integer, got {getattr(self, name)!r}")
+        for name in ("turn_window", "speed_window"):
+            if getattr(self, name) < 2:
+                raise ValueError(f"{name} must be at least 2, got {getattr(self, name)!r}")
         for name in (
             "aim_distance",
             "waypoint_spacing",
@@ -174,6 +185,10 @@ class PIDTracker(Tracker):
             raise ValueError(f"waypoints must have shape (K>=2, 2), got {waypoints.shape}")
         if not np.isfinite(waypoints).all():
             raise ValueError("waypoints contain NaN or infinity")
+        if isinstance(speed, bool) or not isinstance(speed, (int, float, np.integer, np.floating)):
+            raise ValueError(f"speed must be a number, got {speed!r}")
+        if not math.isfinite(speed):
+            raise ValueError(f"speed must be finite, got {speed!r}")
         spacing = np.linalg.norm(np.diff(waypoints, axis=0), axis=1)
         desired_speed = float(spacing.mean() / c.waypoint_spacing)
         midpoints = np.linalg.norm(0.5 * (waypoints[1:] + waypoints[:-1]), axis=1)

@@ -219,15 +219,21 @@ class ActuationMap:
 
     def to_env_action(self, accel: np.ndarray, wheel_angle: np.ndarray) -> np.ndarray:
         """Normalise physical inputs to highway-env's ``ContinuousAction`` box [-1, 1]^2."""
+        for name, value in (("accel", accel), ("wheel_angle", wheel_angle)):
+            if not np.isfinite(np.asarray(value, dtype=float)).all():
+                raise ValueError(f"{name} contains NaN or infinity: {value!r}")
         accel = np.asarray(accel, dtype=float) / self.vehicle.max_accel
         wheel = np.asarray(wheel_angle, dtype=float) / self.vehicle.max_wheel_angle
         return np.clip(np.stack(np.broadcast_arrays(accel, wheel), axis=-1), -1.0, 1.0)
 
     def from_env_action(self, action: np.ndarray) -> np.ndarray:
         """Return the ``(acceleration, wheel_angle)`` that highway-env applies for ``action``."""
-        action = np.clip(np.asarray(action, dtype=float), -1.0, 1.0)
+        action = np.asarray(action, dtype=float)
         if action.shape[-1:] != (2,):
             raise ValueError(f"action must have shape (..., 2), got {action.shape}")
+        if not np.isfinite(action).all():
+            raise ValueError(f"action contains NaN or infinity: {action}")
+        action = np.clip(action, -1.0, 1.0)
         scale = np.array([self.vehicle.max_accel, self.vehicle.max_wheel_angle])
         return action * scale
 

@@ -61,8 +61,12 @@ class CollectConfig:
     policy: str = "expert"
 
     def __post_init__(self) -> None:
+        from planner.registry import parse_policy_name
         from sim.scenarios import SCENARIOS
 
+        for name in ("scenarios", "seeds"):
+            if not isinstance(getattr(self, name), (tuple, list)):
+                raise ValueError(f"{name} must be a tuple, got {getattr(self, name)!r}")
         if not self.scenarios:
             raise ValueError("scenarios must not be empty")
         for sid in self.scenarios:
@@ -70,11 +74,15 @@ class CollectConfig:
                 raise ValueError(f"unknown scenario {sid!r}; valid ids: {', '.join(SCENARIOS)}")
         if not self.seeds:
             raise ValueError("seeds must not be empty")
+        for seed in self.seeds:
+            if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+                raise ValueError(f"seeds must be non-negative integers, got {seed!r}")
         if len(set(self.seeds)) != len(self.seeds):
             raise ValueError("seeds must not repeat")
+        parse_policy_name(self.policy)  # raises naming an unknown policy
         for name in ("sample_every", "shard_episodes"):
             value = getattr(self, name)
-            if not (isinstance(value, int) and value >= 1):
+            if isinstance(value, bool) or not (isinstance(value, int) and value >= 1):
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
 
     def episodes(self) -> list[tuple[str, int]]:

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sim.faults import FaultConfig, fault_label
 from sim.files import atomic_write, atomic_write_text
 from sim.metrics import EpisodeMetrics, aggregate
 
@@ -41,11 +42,20 @@ class Job:
     version: str = ""
     """What the policy's behaviour depends on beyond its name (a checkpoint hash); a cached
     episode of another version is recomputed."""
+    faults: FaultConfig | None = None
+    """Injected faults (:mod:`sim.faults`); part of the cache key, so that an episode cached
+    under another fault setting is recomputed."""
 
     @property
     def key(self) -> str:
-        """Return a file-name-safe identifier."""
-        return f"{self.scenario_id.replace('/', '_')}__{self.seed}"
+        """Return a file-name-safe identifier (with the fault setting, if any)."""
+        key = f"{self.scenario_id.replace('/', '_')}__{self.seed}"
+        return key if self.faults is None else f"{key}__{self.faults.label}"
+
+    @property
+    def fault_record(self) -> dict | None:
+        """Return the fault setting as the episode record stores it (``None`` without)."""
+        return None if self.faults is None else self.faults.to_dict()
 
 
 def _json_default(value):
@@ -96,6 +106,8 @@ def load_cached_record(path: Path, job: Job) -> dict | None:
         return None
     if record.get("policy_version", "") != job.version:
         return None
+    if record.get("faults") != job.fault_record:
+        return None
     return record
 
 
@@ -133,16 +145,19 @@ def run_job(job: Job, out_dir: str | None) -> dict:
             if cached is not None:
                 return cached
     policy = make_policy(job.policy)
-    result = run_episode(policy, job.scenario_id, job.seed, render=job.video)
+    faults = {} if job.faults is None else {"faults": job.faults}
+    result = run_episode(policy, job.scenario_id, job.seed, render=job.video, **faults)
     record = result.metrics.to_dict()
     record["planning_ms"] = result.trace.planning_ms.tolist()
     record["events"] = result.trace.events
     record["policy_version"] = job.version
+    if job.faults is not None:
+        record["faults"] = job.fault_record
     if cache is not None:
         arrays = result.trace.to_arrays()
         atomic_write(cache.with_suffix(".npz"), lambda tmp: np.savez_compressed(tmp, **arrays))
         if job.video and result.frames:
-            from sim.video import write_video
+            from sim.visual import write_video
 
             write_video(result.frames, Path(out_dir) / "videos" / f"{job.policy}__{job.key}.gif")
         atomic_write_text(cache, _dumps(record))
@@ -234,6 +249,7 @@ def build_jobs(
     seeds: list[int],
     episodes: int | None,
     videos: int = 0,
+    faults: FaultConfig | None = None,
 ) -> list[Job]:
     """Return the jobs: every policy on every scenario with the first ``episodes`` seeds.
 
@@ -247,6 +263,8 @@ def build_jobs(
         Use the first ``episodes`` seeds (all of them if ``None``).
     videos : int
         Render the first ``videos`` episodes of every (policy, scenario).
+    faults : FaultConfig, optional
+        Faults injected in every episode.
 
     Returns
     -------
@@ -279,7 +297,9 @@ def build_jobs(
         version = policy_version(policy)
         for scenario in scenarios:
             for k, seed in enumerate(chosen):
-                jobs.append(Job(policy, scenario, int(seed), video=k < videos, version=version))
+                jobs.append(
+                    Job(policy, scenario, int(seed), k < videos, version=version, faults=faults)
+                )
     return jobs
 
 
@@ -341,6 +361,7 @@ def evaluate(
     executor: str = "local",
     videos: int = 0,
     show_progress: bool = True,
+    faults: FaultConfig | None = None,
 ) -> dict:
     """Run the evaluation and write its outputs; return the ``results.json`` content.
 
@@ -364,6 +385,9 @@ def evaluate(
         Save GIFs of the first ``videos`` episodes per policy and scenario.
     show_progress : bool
         Show a progress bar.
+    faults : FaultConfig, optional
+        Faults injected in every episode (:mod:`sim.faults`); recorded in the episode records
+        and as ``config["faults"]``. ``None`` (no faults) leaves the outputs as they were.
 
     Returns
     -------
@@ -389,7 +413,9 @@ def evaluate(
             raise ValueError(f"unknown scenario {scenario!r}; valid ids: {', '.join(SCENARIOS)}")
         canonical.append(scenario)
     scenarios = canonical
-    jobs = build_jobs(policies, scenarios, seeds, episodes, videos)
+    if faults is not None and not isinstance(faults, FaultConfig):
+        raise TypeError(f"faults must be a FaultConfig or None, got {faults!r}")
+    jobs = build_jobs(policies, scenarios, seeds, episodes, videos, faults)
     runner = make_executor(executor, workers)
     bar = None
     if show_progress:
@@ -408,6 +434,8 @@ def evaluate(
         "seeds": sorted({j.seed for j in jobs}),
         "episodes_per_scenario": len({j.seed for j in jobs}),
     }
+    if faults is not None:
+        results["config"]["faults"] = faults.to_dict()
     if out_dir is not None:
         out = Path(out_dir)
         episodes_public = [{k: v for k, v in r.items() if k != "planning_ms"} for r in records]
@@ -417,3 +445,118 @@ def evaluate(
 
         write_report(out, results, episodes_public, format_table(results))
     return results
+
+
+def evaluate_faults(
+    policies: list[str],
+    scenarios: list[str],
+    seeds: list[int],
+    episodes: int | None,
+    out_dir: str | None,
+    settings: list[FaultConfig | None],
+    workers: int = 1,
+    executor: str = "local",
+    videos: int = 0,
+    show_progress: bool = True,
+) -> dict:
+    """Run :func:`evaluate` once per fault setting and summarise the driving scores.
+
+    Every setting writes a full evaluation under ``out_dir/LABEL/`` (its own ``results.json``,
+    report and episode cache); ``out_dir/results.json`` holds the comparison under
+    ``"faults"`` and ``out_dir/report.md`` the summary table and one table per setting.
+
+    Parameters
+    ----------
+    policies, scenarios, seeds, episodes, workers, executor, videos, show_progress
+        As for :func:`evaluate`.
+    out_dir : str or None
+        The sweep directory; ``None`` writes nothing.
+    settings : list of FaultConfig or None
+        The fault settings, ``None`` for no faults (see :func:`sim.faults.parse_fault_settings`).
+
+    Returns
+    -------
+    dict
+        ``{"faults": {"settings", "configs", "driving_score", "ds_loss", "results"},
+        "config"}``: ``settings`` = the labels in order, ``configs[LABEL]`` = the
+        :meth:`FaultConfig.to_dict` (``None`` for no faults), ``driving_score[POLICY][LABEL]``,
+        ``ds_loss[POLICY][LABEL]`` = DS without faults minus
+        DS with them (only when ``"none"`` is among the settings), ``results[LABEL]`` = that
+        setting's ``results.json`` content.
+
+    Raises
+    ------
+    ValueError
+        For no settings or a duplicated one, and as :func:`evaluate`.
+    """
+    labels = [fault_label(setting) for setting in settings]
+    if not labels:
+        raise ValueError("no fault settings selected")
+    duplicated = sorted({label for label in labels if labels.count(label) > 1})
+    if duplicated:
+        raise ValueError(f"duplicated fault setting {duplicated[0]!r}")
+    by_label: dict[str, dict] = {}
+    for label, setting in zip(labels, settings, strict=True):
+        sub = None if out_dir is None else str(Path(out_dir) / label)
+        by_label[label] = evaluate(
+            policies,
+            scenarios,
+            seeds,
+            episodes,
+            sub,
+            workers=workers,
+            executor=executor,
+            videos=videos,
+            show_progress=show_progress,
+            faults=setting,
+        )
+    first = next(iter(by_label.values()))
+    names = list(first["policies"])
+    ds = {
+        p: {label: by_label[label]["policies"][p]["driving_score"] for label in labels}
+        for p in names
+    }
+    loss = {}
+    if "none" in by_label:
+        loss = {p: {label: ds[p]["none"] - ds[p][label] for label in labels} for p in names}
+    summary = {
+        "faults": {
+            "settings": labels,
+            "configs": {
+                label: None if s is None else s.to_dict()
+                for label, s in zip(labels, settings, strict=True)
+            },
+            "driving_score": ds,
+            "ds_loss": loss,
+            "results": by_label,
+        },
+        "config": {k: v for k, v in first["config"].items() if k != "faults"},
+    }
+    if out_dir is not None:
+        out = Path(out_dir)
+        atomic_write_text(out / "results.json", _dumps(summary))
+        lines = ["# Closed-loop evaluation under faults", "", format_fault_summary(summary), ""]
+        for label in labels:
+            lines += [f"## {label}", "", format_table(by_label[label]), ""]
+        atomic_write_text(out / "report.md", "\n".join(lines))
+    return summary
+
+
+def format_fault_summary(summary: dict) -> str:
+    """Return the markdown table of DS per policy (rows) and fault setting (columns).
+
+    A cell reads ``DS (-LOSS)``: the loss against the no-fault column when there is one.
+    """
+    faults = summary["faults"]
+    labels = list(faults["settings"])
+    lines = ["| policy | " + " | ".join(labels) + " |", "|" + "---|" * (len(labels) + 1)]
+    for policy, row in faults["driving_score"].items():
+        cells = []
+        for label in labels:
+            cell = _fmt(row[label])
+            loss = faults["ds_loss"].get(policy, {}).get(label)
+            if label != "none" and loss is not None and not math.isnan(loss):
+                cell += f" ({0.0 - loss:+.1f})".replace("-0.0", "+0.0")
+            cells.append(cell)
+        lines.append(f"| {policy} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)

@@ -8,6 +8,7 @@ gathers the vehicles into arrays and does the rest with numpy.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -196,7 +197,17 @@ class ObservationBuilder:
             self._network_id = id(network)
         return self._lanes
 
-    def build(self, road, ego, route=None, time: float = 0.0, dt: float = 0.1) -> Observation:
+    def build(
+        self,
+        road,
+        ego,
+        route=None,
+        time: float = 0.0,
+        dt: float = 0.1,
+        *,
+        ego_state: np.ndarray | None = None,
+        agent_noise: Callable[[np.ndarray], np.ndarray] | None = None,
+    ) -> Observation:
         """Return the tokens of the current road state.
 
         Parameters
@@ -212,14 +223,35 @@ class ObservationBuilder:
             Simulation time [s].
         dt : float
             Time since the previous call, for the acceleration estimate [s].
+        ego_state : array_like, shape (4,), optional
+            Build as if the ego were at this world ``[x, y, yaw, v]`` (a noisy measurement or
+            an estimate) instead of its true pose and speed: every ego-frame token, the route
+            progress and the speed features use it. The ego's lane (speed limit), its applied
+            steering and its identity (excluded from the agents) are still read from ``ego``.
+        agent_noise : callable, optional
+            ``f(states) -> states`` applied to the other agents' world ``[x, y, yaw, v]``
+            (shape ``(n, 4)``) before they are selected and turned into tokens (measurement
+            noise).
         """
-        pose = np.array([ego.position[0], ego.position[1], ego.heading], dtype=float)
-        speed = float(ego.speed)
+        if ego_state is None:
+            pose = np.array([ego.position[0], ego.position[1], ego.heading], dtype=float)
+            speed = float(ego.speed)
+        else:
+            override = np.asarray(ego_state, dtype=float)
+            if override.shape != (4,):
+                raise ValueError(f"ego_state must have shape (4,), got {override.shape}")
+            pose, speed = override[:3].copy(), float(override[3])
         ego_state = np.array([*pose, speed])
         if not np.isfinite(ego_state).all():
             raise ValueError(f"ego state contains NaN or infinity: {ego_state}")
+        for name, value, low in (("dt", dt, 0.0), ("time", time, None)):
+            real = isinstance(value, (int, float, np.integer, np.floating))
+            if isinstance(value, bool) or not real or not math.isfinite(value):
+                raise ValueError(f"{name} must be a finite number, got {value!r}")
+            if low is not None and value <= low:
+                raise ValueError(f"{name} must be positive, got {value!r}")
 
-        agents, agent_mask, agent_ids = self._agents(road, ego, pose)
+        agents, agent_mask, agent_ids = self._agents(road, ego, pose, agent_noise)
         lanes, lane_mask, lane_width = self.lane_tokens(road.network, pose)
         route_pts, target, command, limit = self._route(route, ego, pose)
 
@@ -245,7 +277,7 @@ class ObservationBuilder:
         )
 
     # ------------------------------------------------------------------ parts
-    def _agents(self, road, ego, pose):
+    def _agents(self, road, ego, pose, agent_noise=None):
         cfg = self.config
         others = [v for v in road.vehicles if v is not ego] + list(road.objects)
         k = cfg.num_agents
@@ -265,6 +297,11 @@ class ObservationBuilder:
             raw[i, 5] = v.WIDTH
         raw[:, 6] = 0.0
         raw[len(others) - len(road.objects) :, 6] = 1.0
+        if agent_noise is not None:
+            noisy = np.asarray(agent_noise(raw[:, :4].copy()), dtype=float)
+            if noisy.shape != (n, 4):
+                raise ValueError(f"agent_noise must return shape ({n}, 4), got {noisy.shape}")
+            raw[:, :4] = noisy
         rel = world_to_ego(raw[:, :2], pose)
         dist2 = (rel * rel).sum(axis=1)
         order = np.argsort(dist2, kind="stable")[:k]

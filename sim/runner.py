@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from dynamics import ActuationMap, Control, VehicleParams
+from sim.faults import FaultConfig, FaultInjector
 from sim.infractions import InfractionMonitor, traffic_speed
 from sim.metrics import EpisodeMetrics, EpisodeTrace, Infraction, score_episode
 from sim.observation import ObservationBuilder
@@ -33,6 +34,7 @@ def run_episode(
     simulation_frequency: int = 10,
     render: bool = False,
     actuation: ActuationMap | None = None,
+    faults: FaultConfig | None = None,
 ) -> EpisodeResult:
     """Drive one episode of ``scenario_id`` from ``seed`` with ``policy``.
 
@@ -50,6 +52,10 @@ def run_episode(
         Keep an rgb frame per step.
     actuation : ActuationMap, optional
         The map from control tuples to physical inputs (the default one otherwise).
+    faults : FaultConfig, optional
+        Sensor noise, dropped observations, actuation delay and the EKF between the simulator
+        and the policy (:mod:`sim.faults`); ``None`` runs without any. What was injected is
+        recorded in the trace events.
 
     Returns
     -------
@@ -58,6 +64,10 @@ def run_episode(
     from planner.policy import EpisodeContext  # planner reads sim types; import lazily
     from sim.scenarios import make_env
 
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    if faults is not None and not isinstance(faults, FaultConfig):
+        raise TypeError(f"faults must be a FaultConfig or None, got {faults!r}")
     env = make_env(
         scenario_id,
         render_mode="rgb_array" if render else None,
@@ -73,6 +83,7 @@ def run_episode(
         builder = ObservationBuilder()
         monitor = InfractionMonitor(spec, DT)
         policy.reset(context)
+        injector = None if faults is None else FaultInjector(faults, int(seed), DT, amap.vehicle)
 
         ego = core.ego
         s_now = float(route.project(ego.position)[0])
@@ -83,10 +94,19 @@ def run_episode(
         termination = "timeout"
         step = 0
         while True:
-            observation = builder.build(core.road, ego, route, time=step * DT, dt=DT)
+            if injector is None:
+                observation = builder.build(core.road, ego, route, time=step * DT, dt=DT)
+            else:
+                observation = injector.observe(builder, core.road, ego, route, step * DT, step)
+                events.extend(injector.pop_events())
             start = time.perf_counter()
             out = policy.act(observation, context)
             planning_ms.append(1e3 * (time.perf_counter() - start))
+            if "fallback" in out.info:
+                events.append({"step": step, "fallback": out.info["fallback"]})
+            if injector is not None:
+                out = injector.command(out, step)
+                events.extend(injector.pop_events())
             speed = float(ego.speed)
             if out.control is not None:
                 control = out.control
@@ -95,10 +115,11 @@ def run_episode(
                 accel, wheel = float(out.accel), float(out.wheel_angle)
                 tup = amap.to_control_tuple(accel, wheel, speed)
                 control = Control(int(tup[0]), float(tup[1]), float(tup[2]))
-            if "fallback" in out.info:
-                events.append({"step": step, "fallback": out.info["fallback"]})
             controls.append(control.as_array())
-            _, _, terminated, truncated, info = env.step(amap.to_env_action(accel, wheel))
+            action = amap.to_env_action(accel, wheel)
+            if injector is not None:
+                injector.applied(*amap.from_env_action(action))
+            _, _, terminated, truncated, info = env.step(action)
             step += 1
             ego = core.ego
             s_now = float(route.project(ego.position, s_hint=s_now)[0])
@@ -111,6 +132,8 @@ def run_episode(
             if terminated or truncated:
                 termination = info.get("termination", "timeout" if truncated else "crashed")
                 break
+        if injector is not None:
+            events.append({"step": step, "faults": injector.summary()})
         infractions = list(monitor.infractions)
         if termination == "timeout":
             infractions.append(Infraction("timeout", step * DT, "time limit reached"))
