@@ -10,6 +10,14 @@ from pathlib import Path
 DEFAULT_COMPARISON = "expert,traj+pid,traj+ctrl,dp-traj,mpc-projection,hydranext"
 """What ``hydranext eval`` compares without ``--policy``."""
 
+FREQUENCY_CHECKPOINTS: dict[tuple[int, int], str] = {
+    (2, 2): "checkpoints/freq-2-2",
+    (2, 10): "checkpoints/hydranext",
+    (10, 10): "checkpoints/freq-10-10",
+}
+"""Default checkpoint directory per (pi_ctrl Hz, pi_dp Hz) of ``hydranext ablate frequency``
+(relative to the working directory; 2/10 is the default recipe, the shipped checkpoint)."""
+
 ABLATIONS: dict[str, list[str]] = {
     "tau": [f"hydranext@tau={tau}" for tau in (1, 2, 3, 4)],
     "proposals": [f"hydranext@n={n}" for n in (5, 10, 20)],
@@ -21,8 +29,11 @@ ABLATIONS: dict[str, list[str]] = {
     "matching": ["hydranext@matching=trajectory", "hydranext@matching=release"],
     "policy": ["hydranext@proposals=dp", "hydranext@proposals=ctrl"],
     "branches": ["traj+pid", "ctrl", "dp-rand", "dp-traj", "traj+ctrl", "hydranext"],
+    "frequency": [f"hydranext@ckpt={path}" for path in FREQUENCY_CHECKPOINTS.values()],
 }
-"""The studies of ``hydranext ablate``: the policy variants each one compares."""
+"""The studies of ``hydranext ablate``: the policy variants each one compares (for
+``frequency``, the default checkpoints; ``--checkpoints`` replaces them, see
+:func:`frequency_study`)."""
 
 
 def _pin_threads() -> None:
@@ -94,12 +105,21 @@ def _eval(args: argparse.Namespace) -> int:
     if args.video < 0:
         print(f"--video must be at least 0, got {args.video}", file=sys.stderr)
         return 2
+    from sim.faults import parse_fault_settings
+
+    try:
+        fault_settings = parse_fault_settings(args.faults, args.ekf)
+    except ValueError as exc:
+        print(f"--faults/--ekf: {exc}", file=sys.stderr)
+        return 2
     if args.checkpoint:
         import os
 
         from learned.policies import CHECKPOINT_ENV
 
         os.environ[CHECKPOINT_ENV] = str(Path(args.checkpoint).resolve())  # workers inherit it
+    if fault_settings != [None]:
+        return _eval_faults(args, policies, scenarios, seeds, fault_settings)
     results = evaluate(
         policies,
         scenarios,
@@ -111,6 +131,31 @@ def _eval(args: argparse.Namespace) -> int:
         videos=args.video,
     )
     print(format_table(results))
+    if args.out:
+        print(f"results written to {args.out}/results.json and {args.out}/report.md")
+    return 0
+
+
+def _eval_faults(args: argparse.Namespace, policies, scenarios, seeds, settings) -> int:
+    """Run ``hydranext eval`` once per fault setting; print one table each and the summary."""
+    from sim.evaluate import evaluate_faults, format_fault_summary, format_table
+
+    summary = evaluate_faults(
+        policies,
+        scenarios,
+        seeds,
+        args.episodes,
+        args.out,
+        settings,
+        workers=args.workers,
+        executor=args.executor,
+        videos=args.video,
+    )
+    for label, results in summary["faults"]["results"].items():
+        print(f"\nfaults: {label}")
+        print(format_table(results))
+    print("\ndriving score per fault setting (change against no faults in brackets)")
+    print(format_fault_summary(summary))
     if args.out:
         print(f"results written to {args.out}/results.json and {args.out}/report.md")
     return 0
@@ -165,6 +210,8 @@ def _train(args: argparse.Namespace) -> int:
             d_model=args.d_model,
             seed=args.seed,
             threads=args.threads,
+            ctrl_hz=args.ctrl_hz,
+            dp_hz=args.dp_hz,
             log_every=min(25, args.steps),
             eval_every=min(250, args.steps),
             checkpoint_every=min(250, args.steps),
@@ -204,6 +251,103 @@ def _openloop(args: argparse.Namespace) -> int:
 DEMO_POLICIES = "expert,traj+pid,ctrl,dp-rand,hydranext"
 
 
+def _train_command(path: str, ctrl_hz: int, dp_hz: int) -> str:
+    """Return the ``hydranext train`` command that writes a (ctrl_hz, dp_hz) checkpoint."""
+    flags = f" --ctrl-hz {ctrl_hz} --dp-hz {dp_hz}" if (ctrl_hz, dp_hz) != (2, 10) else ""
+    return f"hydranext train --data data/train --out {path}{flags}"
+
+
+def frequency_study(checkpoints: str | None = None) -> tuple[list[str], list[str]]:
+    """Return the policies of ``hydranext ablate frequency``: one checkpoint per rate pair.
+
+    The paper's ablation of the control decoder's and the diffusion policy's rates (pi_ctrl /
+    pi_dp = 2/2, 2/10 and 10/10 Hz; it finds 2/10 best). Each pair needs its own training, so
+    the study runs ``hydranext@ckpt=DIR`` on three checkpoint directories, in that order:
+    ``--checkpoints DIR_2_2,DIR_2_10,DIR_10_10``, by default :data:`FREQUENCY_CHECKPOINTS`
+    (``checkpoints/freq-2-2``, ``checkpoints/hydranext``, ``checkpoints/freq-10-10``). Run
+    from the repository root, with the same data and recipe for all three::
+
+        hydranext train --data data/train --out checkpoints/freq-2-2 --ctrl-hz 2 --dp-hz 2
+        hydranext train --data data/train --out checkpoints/freq-2-10
+        hydranext train --data data/train --out checkpoints/freq-10-10 --ctrl-hz 10 --dp-hz 10
+        hydranext ablate frequency \
+            --checkpoints checkpoints/freq-2-2,checkpoints/freq-2-10,checkpoints/freq-10-10
+
+    (the default 2/10 slot is the shipped ``checkpoints/hydranext``; a note is printed when
+    the three checkpoints were trained on different data or with different recipes, which
+    makes the comparison unfair). Each checkpoint's model config must hold the rates of its
+    slot (a config without them is 2/10).
+
+    Parameters
+    ----------
+    checkpoints : str, optional
+        Three comma-separated checkpoint directories (the defaults otherwise).
+
+    Returns
+    -------
+    policies : list of str
+        ``hydranext@ckpt=DIR`` for 2/2, 2/10, 10/10.
+    notes : list of str
+        Differences in data or recipe between the checkpoints (empty when they match).
+
+    Raises
+    ------
+    ValueError
+        For a list that is not three directories, a missing or unreadable checkpoint (the
+        message gives the training command that creates it) or a checkpoint trained at other
+        rates than its slot's.
+    """
+    import json
+
+    slots = list(FREQUENCY_CHECKPOINTS)
+    if checkpoints is None:
+        paths = list(FREQUENCY_CHECKPOINTS.values())
+    else:
+        paths = [p.strip() for p in checkpoints.split(",")]
+        if len(paths) != len(slots) or not all(paths):
+            raise ValueError(
+                f"--checkpoints needs three directories DIR_2_2,DIR_2_10,DIR_10_10, got "
+                f"{checkpoints!r}"
+            )
+    records = []
+    for (ctrl_hz, dp_hz), path in zip(slots, paths, strict=True):
+        config = Path(path) / "config.json"
+        create = _train_command(path, ctrl_hz, dp_hz)
+        if not config.is_file():
+            raise ValueError(
+                f"no {ctrl_hz}/{dp_hz} Hz checkpoint in {path!r}; create it with `{create}`"
+            )
+        try:
+            record = json.loads(config.read_text())
+            model = record["model"]
+            found = (
+                model.get("ctrl", {}).get("frequency_hz", 2),
+                model.get("dp", {}).get("frequency_hz", 10),
+            )
+        except (OSError, ValueError, KeyError, AttributeError) as exc:
+            raise ValueError(f"{config}: unreadable checkpoint config ({exc})") from exc
+        if found != (ctrl_hz, dp_hz):
+            raise ValueError(
+                f"{path!r} holds a {found[0]}/{found[1]} Hz checkpoint, but its slot is "
+                f"{ctrl_hz}/{dp_hz} Hz; pass DIR_2_2,DIR_2_10,DIR_10_10 in that order or "
+                f"retrain it with `{create}`"
+            )
+        records.append(record)
+    notes = []
+    hashes = [str(r.get("data", {}).get("content_hash", ""))[:12] for r in records]
+    if len(set(hashes)) > 1:
+        notes.append(f"the checkpoints were trained on different data (content hashes {hashes})")
+    recipes = []
+    for r in records:
+        recipe = dict(r.get("train", {}))
+        for name in ("ctrl_hz", "dp_hz", "threads"):
+            recipe.pop(name, None)
+        recipes.append(json.dumps(recipe, sort_keys=True))
+    if len(set(recipes)) > 1:
+        notes.append("the checkpoints were trained with different recipes (config.json 'train')")
+    return [f"hydranext@ckpt={path}" for path in paths], notes
+
+
 def _ablate(args: argparse.Namespace) -> int:
     _pin_threads()
     from sim.evaluate import evaluate, format_table
@@ -219,11 +363,21 @@ def _ablate(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(str(exc), file=sys.stderr)
         return 2
+    policies = ABLATIONS[args.study]
+    if args.study == "frequency":
+        try:
+            policies, notes = frequency_study(args.checkpoints)
+        except ValueError as exc:
+            print(f"hydranext ablate frequency: {exc}", file=sys.stderr)
+            return 2
+        for note in notes:
+            print(f"hydranext ablate frequency: note: {note}", file=sys.stderr)
+    elif args.checkpoints is not None:
+        print("--checkpoints applies to the frequency study only", file=sys.stderr)
+        return 2
     out = f"{args.out}/{args.study}"
-    results = evaluate(
-        ABLATIONS[args.study], scenarios, seeds, args.episodes, out, workers=args.workers
-    )
-    print(f"ablation {args.study!r}: {', '.join(ABLATIONS[args.study])}")
+    results = evaluate(policies, scenarios, seeds, args.episodes, out, workers=args.workers)
+    print(f"ablation {args.study!r}: {', '.join(policies)}")
     print(format_table(results))
     print(f"results written to {out}/results.json and {out}/report.md")
     return 0
@@ -254,6 +408,13 @@ def _demo(args: argparse.Namespace) -> int:
     )
     print(format_table(results))
     print(f"results written to {args.out}/results.json and {args.out}/report.md")
+    return 0
+
+
+def _figures(args: argparse.Namespace) -> int:
+    from bench import figures
+
+    figures.main(args.out, args.seed)
     return 0
 
 
@@ -311,6 +472,21 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="checkpoint of the learned policies (default: $HYDRANEXT_CHECKPOINT or the shipped)",
     )
+    ev.add_argument(
+        "--faults",
+        default="none",
+        help="comma-separated fault settings, each none|noise|drop|delay|all (or names joined "
+        "by '+'): sensor noise, 10%% dropped observations, 100 ms actuation delay; several "
+        "settings run one after the other into OUT/SETTING/ with a summary table (default: "
+        "%(default)s)",
+    )
+    ev.add_argument(
+        "--ekf",
+        choices=["on", "off", "both"],
+        default="off",
+        help="settings with noise: the policy sees the EKF estimate (on), the raw measurement "
+        "(off), or both runs (default: %(default)s)",
+    )
     ev.set_defaults(func=_eval)
 
     col = sub.add_parser("collect", help="record expert demonstrations (sharded, resumable)")
@@ -341,6 +517,20 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--d-model", type=int, default=64)
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--threads", type=int, default=1, help="torch threads (%(default)s)")
+    tr.add_argument(
+        "--ctrl-hz",
+        type=int,
+        choices=(2, 10),
+        default=2,
+        help="pi_ctrl rate: 2 (4 queries, 0.5 s apart) or 10 (10, 0.1 s apart) (%(default)s)",
+    )
+    tr.add_argument(
+        "--dp-hz",
+        type=int,
+        choices=(2, 10),
+        default=10,
+        help="pi_dp rate: 10 (10 steps, 1 s) or 2 (4 steps, 2 s) (%(default)s)",
+    )
     tr.set_defaults(func=_train)
 
     ol = sub.add_parser("openloop", help="open-loop report of a checkpoint on held-out samples")
@@ -356,12 +546,25 @@ def build_parser() -> argparse.ArgumentParser:
     ab.add_argument("--seeds", default=None, help="default: the evaluation range")
     ab.add_argument("--workers", type=int, default=2)
     ab.add_argument("--out", default="runs/ablate", help="output directory (%(default)s)")
+    ab.add_argument(
+        "--checkpoints",
+        default=None,
+        metavar="DIR_2_2,DIR_2_10,DIR_10_10",
+        help="frequency study only: the pi_ctrl/pi_dp 2/2, 2/10 and 10/10 Hz checkpoints "
+        f"(default: {','.join(FREQUENCY_CHECKPOINTS.values())}; train the first and last "
+        "with `hydranext train --out DIR --ctrl-hz C --dp-hz D`)",
+    )
     ab.set_defaults(func=_ablate)
 
     demo = sub.add_parser("demo", help="the main job on the shipped defaults")
     demo.add_argument("--workers", type=int, default=2, help="parallel episodes (%(default)s)")
     demo.add_argument("--out", default="runs/demo", help="output directory (%(default)s)")
     demo.set_defaults(func=_demo)
+
+    fig = sub.add_parser("figures", help="the README pictures (refinement, architecture)")
+    fig.add_argument("--out", default="docs/figures", help="output directory (%(default)s)")
+    fig.add_argument("--seed", type=int, default=100_000, help="evaluation seed (%(default)s)")
+    fig.set_defaults(func=_figures)
 
     return parser
 

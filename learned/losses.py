@@ -17,7 +17,7 @@ from torch import Tensor
 
 from learned.encoder import check_shape
 from learned.pi_ctrl import ControlDecoderConfig, control_targets
-from learned.pi_dp import DiffusionPolicy, encode_actions
+from learned.pi_dp import DiffusionPolicy, DiffusionPolicyConfig, encode_actions
 from learned.pi_traj import METRIC_HEADS
 from learned.schema import TRAJ_STEPS
 
@@ -70,6 +70,43 @@ class LossWeights:
             )
         if not 0 <= self.focal_alpha <= 1:
             raise ValueError(f"focal_alpha must lie in [0, 1], got {self.focal_alpha!r}")
+
+
+def expert_sequence(
+    batch: Mapping[str, Tensor], cfg: ControlDecoderConfig | DiffusionPolicyConfig
+) -> Tensor:
+    """Return the expert's control tuples a branch trains on, at its ``frequency_hz``.
+
+    pi_ctrl's ``steps`` or pi_dp's ``horizon`` first tuples of ``cfg.target_field``: ``ctrl``
+    (2 Hz, 4 tuples over 0 .. 1.5 s) or ``ctrl_seq`` (10 Hz, 10 tuples over 0 .. 0.9 s).
+
+    Parameters
+    ----------
+    batch : mapping of str to Tensor
+        A training batch holding the field, each (B, K, 3).
+    cfg : ControlDecoderConfig or DiffusionPolicyConfig
+        The branch's configuration.
+
+    Returns
+    -------
+    Tensor, shape (B, steps, 3)
+
+    Raises
+    ------
+    ValueError
+        If the field is missing or holds fewer tuples than the branch predicts.
+    """
+    steps = cfg.steps if isinstance(cfg, ControlDecoderConfig) else cfg.horizon
+    name = cfg.target_field
+    if name not in batch:
+        raise ValueError(f"batch has no field {name!r} ({cfg.frequency_hz} Hz targets)")
+    seq = batch[name]
+    if seq.dim() != 3 or seq.shape[1] < steps or seq.shape[2] != 3:
+        raise ValueError(
+            f"field {name!r} has shape {tuple(seq.shape)}: fewer than the {steps} tuples at "
+            f"{cfg.frequency_hz} Hz the branch predicts, or not (B, K, 3)"
+        )
+    return seq[:, :steps]
 
 
 def sigmoid_focal_loss(
@@ -193,9 +230,10 @@ def control_loss(
         ``ControlDecoder`` logits: ``brake`` (B, S), ``throttle`` (B, S, nt), ``steer``
         (B, S, ns).
     ctrl : Tensor, shape (B, S, 3)
-        Expert (brake, throttle, steer) per step.
+        Expert (brake, throttle, steer) per step, at ``cfg.frequency_hz`` (see
+        :func:`expert_sequence`).
     cfg : ControlDecoderConfig
-        The decoder's bins.
+        The decoder's bins and steps.
     weights : LossWeights, optional
 
     Returns
@@ -249,7 +287,8 @@ def diffusion_loss(
         True marks padding.
     ego_tok : Tensor, shape (B, d)
     ctrl_seq : Tensor, shape (B, horizon, 3)
-        Expert control tuples at 10 Hz.
+        Expert control tuples at the policy's ``frequency_hz`` (10 Hz by default; see
+        :func:`expert_sequence`).
     generator : torch.Generator, optional
         Source of ``t`` and the noise.
     weights : LossWeights, optional

@@ -8,14 +8,19 @@ import torch
 from torch import nn
 
 from learned.encoder import EncodedScene, SceneEncoder, SceneEncoderConfig
-from learned.pi_ctrl import ControlDecoder, ControlDecoderConfig
+from learned.pi_ctrl import ControlDecoder, ControlDecoderConfig, check_frequency
 from learned.pi_dp import DiffusionPolicy, DiffusionPolicyConfig
 from learned.pi_traj import TrajectoryDecoder, TrajectoryDecoderConfig
 
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """Sizes of every part of :class:`HydraModel`."""
+    """Sizes of every part of :class:`HydraModel`, and the rates of pi_ctrl and pi_dp.
+
+    The control decoder's and the diffusion policy's sequence rates are
+    ``ctrl.frequency_hz`` (2 Hz by default) and ``dp.frequency_hz`` (10 Hz by default); the
+    planner reads them from here (the loaded checkpoint's config), never from a global.
+    """
 
     encoder: SceneEncoderConfig = field(default_factory=SceneEncoderConfig)
     traj: TrajectoryDecoderConfig = field(default_factory=TrajectoryDecoderConfig)
@@ -33,12 +38,16 @@ class ModelConfig:
             raise ValueError(f"all parts must share one d_model, got {widths}")
 
     def to_json(self) -> dict:
-        """Return a JSON-serialisable dict (what the checkpoint stores)."""
+        """Return a JSON-serialisable dict (what the checkpoint stores, frequencies included)."""
         return asdict(self)
 
     @classmethod
     def from_json(cls, data: dict) -> ModelConfig:
-        """Inverse of :meth:`to_json`; raises ``ValueError`` on unknown or invalid keys."""
+        """Inverse of :meth:`to_json`; raises ``ValueError`` on unknown or invalid keys.
+
+        A missing key takes its default: a checkpoint written before the frequency setting
+        existed loads as pi_ctrl at 2 Hz and pi_dp at 10 Hz, which is how it was trained.
+        """
         parts = {"encoder": SceneEncoderConfig, "traj": TrajectoryDecoderConfig}
         parts.update({"ctrl": ControlDecoderConfig, "dp": DiffusionPolicyConfig})
         unknown = sorted(set(data) - set(parts))
@@ -53,13 +62,33 @@ class ModelConfig:
         return cls(**built)
 
     @classmethod
-    def sized(cls, d_model: int = 64, vocab_size: int = 1024) -> ModelConfig:
-        """Return the default configuration at width ``d_model`` with ``vocab_size`` anchors."""
+    def sized(
+        cls, d_model: int = 64, vocab_size: int = 1024, ctrl_hz: int = 2, dp_hz: int = 10
+    ) -> ModelConfig:
+        """Return the default configuration at width ``d_model`` with ``vocab_size`` anchors.
+
+        Parameters
+        ----------
+        d_model : int
+            Token width of every part.
+        vocab_size : int
+            Anchors of pi_traj's vocabulary.
+        ctrl_hz, dp_hz : {2, 10}
+            Rates of pi_ctrl and pi_dp; each branch predicts every tuple the data holds at its
+            rate (2 Hz: 4 tuples, 2 s; 10 Hz: 10 tuples, 1 s).
+
+        Raises
+        ------
+        ValueError
+            On a size that is not a positive integer or a rate other than 2 or 10 (named).
+        """
+        check_frequency("ctrl_hz", ctrl_hz)
+        check_frequency("dp_hz", dp_hz)
         return cls(
             SceneEncoderConfig(d_model=d_model),
             TrajectoryDecoderConfig(d_model=d_model, vocab_size=vocab_size),
-            ControlDecoderConfig(d_model=d_model),
-            DiffusionPolicyConfig(d_model=d_model),
+            ControlDecoderConfig(d_model=d_model, frequency_hz=ctrl_hz),
+            DiffusionPolicyConfig(d_model=d_model, frequency_hz=dp_hz),
         )
 
 

@@ -1,8 +1,14 @@
-"""pi_ctrl: the control decoder of Hydra-NeXt, classifying control tuples at 2 Hz.
+"""pi_ctrl: the control decoder of Hydra-NeXt, classifying control tuples at 2 Hz (or 10 Hz).
 
 ``steps`` learned control queries (plus the ego token) go through transformer decoder layers:
 self-attention among the queries, cross-attention to the environment tokens. Per step, three
 MLP heads give a brake logit, throttle-bin logits and steer-bin logits.
+
+The rate of the decoded sequence is ``frequency_hz`` (:data:`FREQUENCIES_HZ`): 2 Hz by default
+(4 queries 0.5 s apart, trained on the sample field ``ctrl``), or 10 Hz (10 queries 0.1 s apart,
+trained on ``ctrl_seq``: 1 s), the paper's frequency ablation. :data:`SEQUENCE_FIELDS` and
+:data:`SEQUENCE_STEPS` say which field holds the expert tuples at each rate and how many; the
+diffusion policy uses the same tables.
 """
 
 from __future__ import annotations
@@ -23,11 +29,35 @@ from learned.encoder import (
     keep_mask,
     mlp,
 )
-from learned.schema import CTRL_STEPS
+from learned.schema import CTRL_STEPS, DP_STEPS, POLICY_DT
 
 DEFAULT_STEER_BINS = (-0.7, -0.5, -0.3, -0.2, -0.1, 0.0, 0.1, 0.2, 0.3, 0.5, 0.7)
 """The release's steer bins made symmetric."""
 DEFAULT_THROTTLE_BINS = (0.0, 0.3, 0.5, 0.7, 1.0)
+FREQUENCIES_HZ = (2, 10)
+"""Rates [Hz] a control sequence (pi_ctrl's or pi_dp's) can be predicted at."""
+SEQUENCE_FIELDS = {2: "ctrl", 10: "ctrl_seq"}
+"""Sample field (:mod:`learned.schema`) holding the expert's tuples at each rate."""
+SEQUENCE_STEPS = {2: CTRL_STEPS, 10: DP_STEPS}
+"""Tuples that field holds: 4 at 2 Hz (0 .. 1.5 s), 10 at 10 Hz (0 .. 0.9 s)."""
+
+
+def check_frequency(name: str, value: object) -> int:
+    """Return ``value`` if it is one of :data:`FREQUENCIES_HZ`, else raise naming it.
+
+    Raises
+    ------
+    ValueError
+        If ``value`` is not the integer 2 or 10 (a bool or a float such as 2.0 is refused too).
+    """
+    if isinstance(value, bool) or not isinstance(value, int) or value not in FREQUENCIES_HZ:
+        raise ValueError(f"{name} must be one of {FREQUENCIES_HZ} [Hz], got {value!r}")
+    return value
+
+
+def hold_steps(frequency_hz: int) -> int:
+    """Return the 10 Hz policy steps one tuple of a ``frequency_hz`` sequence lasts (5 or 1)."""
+    return round(1.0 / (check_frequency("frequency_hz", frequency_hz) * POLICY_DT))
 
 
 def _check_bins(name: str, bins: Sequence[float], low: float, high: float) -> None:
@@ -55,14 +85,19 @@ class ControlDecoderConfig:
     ffn_mult : int
         Feed-forward width as a multiple of ``d_model``.
     dropout : float
-    steps : int
-        Control queries, 0.5 s apart (the first applies now).
+    steps : int, optional
+        Control queries, ``1 / frequency_hz`` apart (the first applies now). Defaults to every
+        tuple the data holds at that rate (:data:`SEQUENCE_STEPS`): 4 at 2 Hz, 10 at 10 Hz.
     steer_bins : tuple of float
         Steer bin values in [-1, 1], increasing.
     throttle_bins : tuple of float
         Throttle bin values in [0, 1], increasing.
     brake_threshold : float
         Brake when its probability exceeds this.
+    frequency_hz : {2, 10}
+        Rate of the decoded sequence: 2 Hz (the paper's default, trained on ``ctrl``) or 10 Hz
+        (trained on the first ``steps`` tuples of ``ctrl_seq``). A checkpoint whose config lacks
+        the field was trained at 2 Hz.
     """
 
     d_model: int = 64
@@ -70,12 +105,16 @@ class ControlDecoderConfig:
     layers: int = 2
     ffn_mult: int = 2
     dropout: float = 0.0
-    steps: int = CTRL_STEPS
+    steps: int | None = None
     steer_bins: tuple[float, ...] = DEFAULT_STEER_BINS
     throttle_bins: tuple[float, ...] = DEFAULT_THROTTLE_BINS
     brake_threshold: float = 0.6
+    frequency_hz: int = 2
 
     def __post_init__(self) -> None:
+        check_frequency("frequency_hz", self.frequency_hz)
+        if self.steps is None:
+            object.__setattr__(self, "steps", SEQUENCE_STEPS[self.frequency_hz])
         object.__setattr__(self, "steer_bins", tuple(self.steer_bins))
         object.__setattr__(self, "throttle_bins", tuple(self.throttle_bins))
         check_heads(self.d_model, self.heads)
@@ -87,6 +126,16 @@ class ControlDecoderConfig:
         if not (isinstance(self.brake_threshold, int | float) and 0 < self.brake_threshold < 1):
             raise ValueError(f"brake_threshold must lie in (0, 1), got {self.brake_threshold!r}")
 
+    @property
+    def period_s(self) -> float:
+        """Time between two decoded tuples [s] (0.5 at 2 Hz, 0.1 at 10 Hz)."""
+        return 1.0 / self.frequency_hz
+
+    @property
+    def target_field(self) -> str:
+        """The sample field whose first ``steps`` tuples are the training targets."""
+        return SEQUENCE_FIELDS[self.frequency_hz]
+
 
 def control_targets(ctrl: Tensor, cfg: ControlDecoderConfig) -> dict[str, Tensor]:
     """Classification targets of control tuples.
@@ -94,7 +143,7 @@ def control_targets(ctrl: Tensor, cfg: ControlDecoderConfig) -> dict[str, Tensor
     Parameters
     ----------
     ctrl : Tensor, shape (B, steps, 3)
-        (brake, throttle, steer) per step.
+        (brake, throttle, steer) per step, at ``cfg.frequency_hz``.
     cfg : ControlDecoderConfig
         The bins.
 
@@ -115,7 +164,7 @@ def control_targets(ctrl: Tensor, cfg: ControlDecoderConfig) -> dict[str, Tensor
 
 
 class ControlDecoder(nn.Module):
-    """Predict discretised control tuples for ``steps`` future steps.
+    """Predict discretised control tuples for ``steps`` future steps at ``cfg.frequency_hz``.
 
     Parameters
     ----------

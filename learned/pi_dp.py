@@ -1,13 +1,13 @@
-"""pi_dp: a conditional diffusion policy proposing N smooth 10 Hz control sequences.
+"""pi_dp: a conditional diffusion policy proposing N smooth 10 Hz (or 2 Hz) control sequences.
 
-Actions are (throttle, steer) per 0.1 s step with braking encoded as throttle = -1, the Hydra-NeXt
-release's encoding, so that every action lies in [-1, 1] and ``clip_sample`` applies. The
-denoiser is a small pre-norm transformer over the ``horizon`` noisy action steps (input
-projection + position embedding + conditioning vector). In every block the action tokens of a
-proposal attend, in one softmax, to that proposal's steps (self-attention) and to the
-environment tokens (cross-attention); the conditioning vector (sinusoidal diffusion-time
-embedding through an MLP, plus a projection of the ego token) is added at the input and, through
-a per-block projection, at the start of every block.
+Actions are (throttle, steer) per step of ``1 / frequency_hz`` s with braking encoded as
+throttle = -1, the Hydra-NeXt release's encoding, so that every action lies in [-1, 1] and
+``clip_sample`` applies. The denoiser is a small pre-norm transformer over the ``horizon``
+noisy action steps (input projection + position embedding + conditioning vector). In every
+block the action tokens of a proposal attend, in one softmax, to that proposal's steps
+(self-attention) and to the environment tokens (cross-attention); the conditioning vector
+(sinusoidal diffusion-time embedding through an MLP, plus a projection of the ego token) is
+added at the input and, through a per-block projection, at the start of every block.
 
 Sampling denoises all N proposals of all B samples in one batched call per denoising step (the
 only Python loop is over denoising steps). The N proposals share their condition: the scene keys
@@ -15,6 +15,11 @@ and values are computed once per sample and broadcast to all proposals (the same
 repeating the tokens N times, without recomputing them), and the conditioning vectors of all
 denoising steps are computed before the loop. On CPU a planning step is dominated by
 per-operation overhead, so the block is kept to few tensor operations.
+
+The sequence rate is ``frequency_hz`` (:data:`learned.pi_ctrl.FREQUENCIES_HZ`): 10 Hz by default
+(``horizon`` 10, 1 s, trained on the sample field ``ctrl_seq``), or 2 Hz for the paper's
+frequency ablation (``horizon`` 4, 2 s, trained on ``ctrl``: the 2 Hz tuples the data holds).
+The planner holds each 2 Hz tuple for five 0.1 s steps before rolling it out.
 """
 
 from __future__ import annotations
@@ -38,7 +43,7 @@ from learned.encoder import (
     mlp,
     sinusoidal_embedding,
 )
-from learned.schema import DP_STEPS
+from learned.pi_ctrl import SEQUENCE_FIELDS, SEQUENCE_STEPS, check_frequency
 
 SAMPLERS = ("ddim", "ddpm")
 BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2")
@@ -54,8 +59,10 @@ class DiffusionPolicyConfig:
 
     Parameters
     ----------
-    horizon : int
-        Action steps per sequence (10 Hz).
+    horizon : int, optional
+        Action steps per sequence, ``1 / frequency_hz`` apart. Defaults to every tuple the data
+        holds at that rate (:data:`learned.pi_ctrl.SEQUENCE_STEPS`): 10 at 10 Hz (1 s), 4 at
+        2 Hz (2 s).
     action_dim : int
         2: (throttle with brake as -1, steer).
     d_model : int
@@ -79,9 +86,13 @@ class DiffusionPolicyConfig:
         Default N of :meth:`DiffusionPolicy.sample`.
     ddim_eta : float
         DDIM noise scale (0: deterministic given the initial noise).
+    frequency_hz : {2, 10}
+        Rate of the action sequences: 10 Hz (the paper's default, trained on ``ctrl_seq``) or
+        2 Hz (trained on the first ``horizon`` tuples of ``ctrl``). A checkpoint whose config
+        lacks the field was trained at 10 Hz.
     """
 
-    horizon: int = DP_STEPS
+    horizon: int | None = None
     action_dim: int = 2
     d_model: int = 64
     layers: int = 1
@@ -97,8 +108,12 @@ class DiffusionPolicyConfig:
     inference_steps: int = 10
     num_proposals: int = 10
     ddim_eta: float = 0.0
+    frequency_hz: int = 10
 
     def __post_init__(self) -> None:
+        check_frequency("frequency_hz", self.frequency_hz)
+        if self.horizon is None:
+            object.__setattr__(self, "horizon", SEQUENCE_STEPS[self.frequency_hz])
         check_heads(self.d_model, self.heads)
         for name in ("horizon", "layers", "ffn_mult", "num_train_timesteps", "inference_steps"):
             check_positive_int(name, getattr(self, name))
@@ -125,6 +140,16 @@ class DiffusionPolicyConfig:
             raise ValueError(f"ddim_eta must be a finite number, got {self.ddim_eta!r}")
         if self.ddim_eta < 0:
             raise ValueError(f"ddim_eta must be >= 0, got {self.ddim_eta!r}")
+
+    @property
+    def period_s(self) -> float:
+        """Time between two action steps [s] (0.1 at 10 Hz, 0.5 at 2 Hz)."""
+        return 1.0 / self.frequency_hz
+
+    @property
+    def target_field(self) -> str:
+        """The sample field whose first ``horizon`` tuples are the training targets."""
+        return SEQUENCE_FIELDS[self.frequency_hz]
 
     def make_scheduler(self, kind: str) -> DDPMScheduler | DDIMScheduler:
         """Build a fresh diffusers scheduler of ``kind`` ("ddpm" or "ddim") with this schedule."""

@@ -127,7 +127,7 @@ class ControlDecoderPolicy(LearnedPolicy):
     name = "ctrl"
 
     def act(self, observation: Observation, context: EpisodeContext) -> PolicyOutput:
-        """Apply the first of the four decoded controls."""
+        """Apply the first of the decoded controls (C^1, at either of pi_ctrl's rates)."""
         with torch.inference_mode():
             scene = self.model.encoder(observation_batch(observation))
             decoded = self.model.pi_ctrl.decode(self.model.pi_ctrl(*scene))
@@ -153,7 +153,11 @@ class DiffusionRandomPolicy(LearnedPolicy):
         self.rng = np.random.default_rng([int(context.seed), 31])
 
     def proposals(self, observation: Observation) -> np.ndarray:
-        """Return the N decoded control sequences ``(N, 10, 3)``."""
+        """Return the N decoded control sequences ``(N, horizon, 3)`` at pi_dp's rate.
+
+        Ten 10 Hz steps by default (four 2 Hz ones for a 2 Hz pi_dp); only the first tuple is
+        applied, which is the same control at either rate.
+        """
         from learned.pi_dp import decode_actions
 
         with torch.inference_mode():

@@ -27,8 +27,15 @@ from learned.checkpoint import check_state_matches, load_checkpoint, save_checkp
 from learned.collect import CODE_VERSION
 from learned.dataset import LABEL_KEYS, TrainingSet, episode_split
 from learned.labels import LabelConfig
-from learned.losses import LossWeights, control_loss, diffusion_loss, trajectory_loss
+from learned.losses import (
+    LossWeights,
+    control_loss,
+    diffusion_loss,
+    expert_sequence,
+    trajectory_loss,
+)
 from learned.model import HydraModel, ModelConfig
+from learned.pi_ctrl import check_frequency
 from learned.pi_traj import ScoreWeights
 from sim.files import atomic_write
 
@@ -68,6 +75,12 @@ class TrainConfig:
         torch intra-op threads.
     losses : LossWeights
         Loss weights.
+    ctrl_hz : {2, 10}
+        Rate of pi_ctrl's sequence: 2 Hz (4 queries 0.5 s apart, on ``ctrl``) or 10 Hz (10
+        queries 0.1 s apart, on ``ctrl_seq``). Stored in the checkpoint's model config.
+    dp_hz : {2, 10}
+        Rate of pi_dp's sequences: 10 Hz (10 steps, 1 s, on ``ctrl_seq``) or 2 Hz (4 steps,
+        2 s, on ``ctrl``). Stored in the checkpoint's model config.
     """
 
     steps: int = 5000
@@ -86,10 +99,14 @@ class TrainConfig:
     checkpoint_every: int = 250
     threads: int = 1
     losses: LossWeights = field(default_factory=LossWeights)
+    ctrl_hz: int = 2
+    dp_hz: int = 10
 
     def __post_init__(self) -> None:
         if isinstance(self.losses, dict):
             object.__setattr__(self, "losses", LossWeights(**self.losses))
+        check_frequency("ctrl_hz", self.ctrl_hz)
+        check_frequency("dp_hz", self.dp_hz)
         for name in (
             "steps",
             "batch_size",
@@ -183,9 +200,18 @@ def _losses(
     labels = {k: batch[k][:nt] for k in LABEL_KEYS} if LABEL_KEYS[0] in batch else None
     anchors = model.pi_traj.anchors
     lt, parts_t = trajectory_loss(traj_out, anchors, batch["traj"][:nt], labels, weights)
-    lc, parts_c = control_loss(model.pi_ctrl(*scene), batch["ctrl"], model.pi_ctrl.cfg, weights)
+    ctrl_cfg, dp_cfg = model.pi_ctrl.cfg, model.pi_dp.cfg
+    lc, parts_c = control_loss(
+        model.pi_ctrl(*scene), expert_sequence(batch, ctrl_cfg), ctrl_cfg, weights
+    )
     ld, parts_d = diffusion_loss(
-        model.pi_dp, scene.tokens, scene.pad_mask, scene.ego, batch["ctrl_seq"], generator, weights
+        model.pi_dp,
+        scene.tokens,
+        scene.pad_mask,
+        scene.ego,
+        expert_sequence(batch, dp_cfg),
+        generator,
+        weights,
     )
     parts = {**parts_t, **parts_c, **parts_d}
     return lt + lc + ld, {k: float(v) for k, v in parts.items()}
@@ -247,7 +273,7 @@ def train(
     val_set = TrainingSet(arrays, labels, val_idx) if val_idx.size else None
 
     torch.manual_seed(cfg.seed)
-    model_cfg = ModelConfig.sized(cfg.d_model, cfg.vocab_size)
+    model_cfg = ModelConfig.sized(cfg.d_model, cfg.vocab_size, cfg.ctrl_hz, cfg.dp_hz)
     model = HydraModel(model_cfg, torch.from_numpy(anchors))
     model.encoder.normalizer.fit({k: arrays[k][train_idx] for k in arrays})
     del arrays
@@ -261,7 +287,7 @@ def train(
     generator = torch.Generator().manual_seed(cfg.seed)
     step = 0
     state_path = work / "train_state.pt"
-    run_key = {"train": _json_config(cfg), "data": manifest["content_hash"]}
+    run_key = {"train": _resume_config(cfg), "data": manifest["content_hash"]}
     if state_path.exists():
         state = torch.load(state_path, weights_only=False)
         if state.get("run_key") == run_key:
@@ -469,6 +495,19 @@ def calibrate_score_weights(model: HydraModel, data: TrainingSet) -> dict:
 
 def _json_config(cfg: TrainConfig) -> dict:
     return json.loads(json.dumps(asdict(cfg)))
+
+
+def _resume_config(cfg: TrainConfig) -> dict:
+    """Return the recipe a saved training state must match to be resumed.
+
+    The frequencies enter only when they differ from the defaults, so that a training state
+    saved before they existed (same recipe, 2 Hz / 10 Hz) still resumes.
+    """
+    record = _json_config(cfg)
+    for name, default in (("ctrl_hz", 2), ("dp_hz", 10)):
+        if record.get(name) == default:
+            del record[name]
+    return record
 
 
 def _log_writer(path: Path, fresh: bool):

@@ -10,6 +10,12 @@ One step of :class:`HydraNeXtPolicy` (``"hydranext"``), under ``torch.inference_
 5. PID(T) with the TCP waypoint PID;
 6. :func:`planner.refinement.refine`: nearest-neighbour matching and the brake-vote ensemble.
 
+The rates in 3. and 4. are the loaded model's (``model.config.ctrl.frequency_hz``, 2 Hz by
+default, and ``model.config.dp.frequency_hz``, 10 Hz by default; the paper's frequency
+ablation trains the other combinations). A 2 Hz sequence becomes 10 Hz controls by holding
+each tuple for 5 steps before the rollouts and the matching (:func:`planner.refinement.
+to_policy_rate`); a 10 Hz one is used as it is. C^1 is the first tuple at either rate.
+
 Only the branches the configured candidates use are run (``traj+ctrl`` does not sample pi_dp).
 
 Fallbacks (never raise mid-episode; ``info["fallback"]`` says what happened): a branch that
@@ -42,7 +48,13 @@ from learned.pi_dp import SAMPLERS, decode_actions
 from learned.policies import SAFE_CONTROL, LearnedPolicy, observation_batch
 from learned.schema import TRAJ_DT, TRAJ_STEPS
 from planner.policy import EpisodeContext, PolicyOutput
-from planner.refinement import RefinementConfig, RefinementResult, refine
+from planner.refinement import (
+    POLICY_HZ,
+    RefinementConfig,
+    RefinementResult,
+    refine,
+    to_policy_rate,
+)
 from sim.observation import Observation
 
 TRAJ_TIMES = TRAJ_DT * np.arange(1, TRAJ_STEPS + 1)
@@ -61,10 +73,11 @@ class StepRecord:
         The matching and ensemble (None when a fallback skipped it).
     trajectory : ndarray (6, 2) or None
         T, ego frame.
-    ctrl_seq : ndarray (4, 3) or None
-        pi_ctrl's tuples.
-    proposals : ndarray (N, 10, 3) or None
-        pi_dp's finite proposals (decoded tuples).
+    ctrl_seq : ndarray (K, 3) or None
+        pi_ctrl's tuples at its own rate (four at 2 Hz by default, ten at 10 Hz).
+    proposals : ndarray (N, L, 3) or None
+        pi_dp's finite proposals (decoded tuples) at 10 Hz: ten steps by default; a 2 Hz
+        pi_dp's four tuples held for 5 steps each (20).
     pid_control : Control or None
         PID(T).
     timings_ms : dict of str to float
@@ -118,7 +131,8 @@ def control_decoder_proposals(decoded: dict, count: int, horizon: int) -> np.nda
     "top-N pi_ctrl" row). Every (brake, throttle bin, steer bin) combination of the first step
     is scored by its probability under pi_ctrl's independent heads: ``(1 - p_brake) p_throttle
     p_steer`` without braking and ``p_brake p_steer`` with it; the ``count`` most likely become
-    constant 10 Hz sequences.
+    constant sequences (at pi_dp's rate; :meth:`ProposalSampling._proposals` holds them at
+    10 Hz like pi_dp's own).
 
     Parameters
     ----------
@@ -127,7 +141,7 @@ def control_decoder_proposals(decoded: dict, count: int, horizon: int) -> np.nda
     count : int
         Proposals wanted.
     horizon : int
-        Steps per proposal.
+        Steps per proposal (pi_dp's ``horizon``).
 
     Returns
     -------
@@ -189,7 +203,17 @@ class ProposalSampling:
         self.generator = torch.Generator().manual_seed(int(seed))
 
     def _proposals(self, scene) -> np.ndarray:
-        """Return the N decoded proposals ``(N, horizon, 3)`` (may contain NaN)."""
+        """Return the N decoded proposals as 10 Hz controls (may contain NaN).
+
+        ``(N, horizon * hold, 3)``: pi_dp's sequences at its own rate
+        (``dp_config.frequency_hz``), each tuple held for ``hold`` = 10 / rate steps of 0.1 s
+        (:func:`planner.refinement.to_policy_rate`), so that every consumer rolls them out as
+        10 Hz controls.
+        """
+        return to_policy_rate(self._raw_proposals(scene), self.dp_config.frequency_hz)
+
+    def _raw_proposals(self, scene) -> np.ndarray:
+        """Return the N decoded proposals ``(N, horizon, 3)`` at pi_dp's rate (may hold NaN)."""
         dp = self.model.pi_dp
         n = self.dp_config.num_proposals
         if getattr(self, "proposal_source", "dp") == "ctrl":
@@ -227,6 +251,11 @@ class HydraNeXtPolicy(ProposalSampling, ModelPolicy):
         Denoising steps (the checkpoint's otherwise).
     model : HydraModel, optional
         Use this model instead of loading a checkpoint (timing, tests).
+    proposal_source : {"dp", "ctrl"}
+        Proposals from pi_dp, or pi_ctrl's top-N first-step tuples (an ablation).
+    brake_threshold : float, optional
+        pi_ctrl's brake probability threshold in (0, 1) (the checkpoint's calibrated one
+        otherwise); the named policy takes it from :mod:`planner.tuning`.
 
     Attributes
     ----------
@@ -250,10 +279,17 @@ class HydraNeXtPolicy(ProposalSampling, ModelPolicy):
         inference_steps: int | None = None,
         model: HydraModel | None = None,
         proposal_source: str = "dp",
+        brake_threshold: float | None = None,
     ) -> None:
         super().__init__(checkpoint, model)
         if proposal_source not in ("dp", "ctrl"):
             raise ValueError(f"proposal_source must be 'dp' or 'ctrl', got {proposal_source!r}")
+        self.brake_threshold = brake_threshold
+        self._ctrl_cfg = None  # pi_ctrl's config with this policy's threshold, swapped in per call
+        if brake_threshold is not None:
+            self._ctrl_cfg = dataclasses.replace(  # validates the value
+                self.model.pi_ctrl.cfg, brake_threshold=brake_threshold
+            )
         self.proposal_source = proposal_source
         if refinement is None:
             refinement = self.default_refinement()
@@ -269,6 +305,21 @@ class HydraNeXtPolicy(ProposalSampling, ModelPolicy):
         self.pid.reset()
         self._seed(context.seed)
         self.last = None
+
+    def _controls(self, scene) -> np.ndarray:
+        """pi_ctrl's tuples, with this policy's brake threshold if it has one.
+
+        The (possibly shared) model keeps its own config: the override is swapped in for the
+        call only, as :class:`ProposalSampling` does for the sampler.
+        """
+        if self._ctrl_cfg is None:
+            return super()._controls(scene)
+        ctrl = self.model.pi_ctrl
+        saved, ctrl.cfg = ctrl.cfg, self._ctrl_cfg
+        try:
+            return super()._controls(scene)
+        finally:
+            ctrl.cfg = saved
 
     # ------------------------------------------------------------------ branches
     def _branch(self, name: str, fn, fallbacks: list[str], timings: dict, key: str):
@@ -359,6 +410,8 @@ class HydraNeXtPolicy(ProposalSampling, ModelPolicy):
                     pid if "pid" in restricted.candidates else None,
                     speed,
                     restricted,
+                    ctrl_hz=self.model.pi_ctrl.cfg.frequency_hz,
+                    proposal_hz=POLICY_HZ,  # _proposals already holds them at 10 Hz
                 )
             except Exception as exc:  # noqa: BLE001
                 fallbacks.append(f"refinement failed: {type(exc).__name__}: {exc}")

@@ -8,7 +8,10 @@ Algorithm 1 of the paper, batched and in numpy:
    :meth:`VehicleParams.highway_env` (the map and the model the simulator receives), from the
    ego-frame origin ``[0, 0, 0, speed]``. Shorter sequences are padded by repeating their last
    tuple so that one call covers the longest; each rollout is cut back to its own length, and
-   comparisons use only the times both sides cover.
+   comparisons use only the times both sides cover. The rates are the branches' own
+   (``ctrl_hz``, ``proposal_hz`` of :func:`refine`, which the planner reads from the loaded
+   model's config): a 2 Hz sequence is held for 5 steps of 0.1 s (:func:`to_policy_rate`), a
+   10 Hz one is used as it is, so that every rollout and every matching distance is at 10 Hz.
 2. ``i = argmin_n L2(rollout_n, T)`` and ``j = argmin_n L2(rollout_n, rollout(C))``.
 3. Candidates ``PID(T)``, ``C^1``, the first tuple of proposal ``i`` and that of proposal ``j``
    are ensembled into one control (:func:`ensemble`).
@@ -43,6 +46,8 @@ RELEASE_TIMES = (0.5, 1.0)
 """Times [s] compared by the release's matching."""
 HOLD_STEPS = round(CTRL_DT / POLICY_DT)
 """10 Hz steps each 2 Hz control-decoder tuple is held for (5)."""
+POLICY_HZ = round(1.0 / POLICY_DT)
+"""Rate of the closed loop and of the rollouts (10 Hz)."""
 
 
 def _finite_number(name: str, value: object) -> float:
@@ -181,8 +186,9 @@ class RefinementResult:
         Each candidate's brake vote (after the PID rule).
     proposal_rollouts : ndarray, shape (N, L+1, 4) or None
         Ego-frame states of the proposals, 10 Hz from t = 0.
-    ctrl_rollout : ndarray, shape (20+1, 4) or None
-        Ego-frame states of the held control-decoder sequence.
+    ctrl_rollout : ndarray, shape (M+1, 4) or None
+        Ego-frame states of the control-decoder sequence at 10 Hz (held: 20+1 for four 2 Hz
+        tuples, 10+1 for ten 10 Hz ones).
     distances_to_T, distances_to_ctrl : ndarray, shape (N,) or None
         Matching distances [m].
     config : RefinementConfig
@@ -262,8 +268,48 @@ def default_models() -> tuple[ActuationMap, KinematicBicycle]:
 
 
 def hold_controls(ctrl_seq: np.ndarray, hold_steps: int = HOLD_STEPS) -> np.ndarray:
-    """Hold each 2 Hz tuple for ``hold_steps`` 10 Hz steps: (K, 3) -> (K * hold_steps, 3)."""
-    return np.repeat(np.asarray(ctrl_seq, dtype=float), hold_steps, axis=0)
+    """Hold each tuple for ``hold_steps`` 10 Hz steps along the step axis (the second last).
+
+    (K, 3) -> (K * hold_steps, 3); a batch (N, K, 3) -> (N, K * hold_steps, 3).
+    """
+    return np.repeat(np.asarray(ctrl_seq, dtype=float), hold_steps, axis=-2)
+
+
+def hold_steps_for(frequency_hz: int, name: str = "frequency_hz") -> int:
+    """Return the 10 Hz steps one tuple of a ``frequency_hz`` sequence lasts (2 Hz: 5, 10 Hz: 1).
+
+    Raises
+    ------
+    ValueError
+        Naming ``name`` and the value, unless it is a positive integer dividing 10.
+    """
+    if (
+        isinstance(frequency_hz, bool)
+        or not isinstance(frequency_hz, int | np.integer)
+        or frequency_hz < 1
+        or POLICY_HZ % int(frequency_hz)
+    ):
+        raise ValueError(
+            f"{name} must be a whole divisor of the {POLICY_HZ} Hz policy rate (the learned "
+            f"branches run at 2 or 10 Hz), got {frequency_hz!r}"
+        )
+    return POLICY_HZ // int(frequency_hz)
+
+
+def to_policy_rate(sequences: np.ndarray, frequency_hz: int) -> np.ndarray:
+    """Turn control sequences at ``frequency_hz`` into 10 Hz controls by holding each tuple.
+
+    A 2 Hz sequence (..., K, 3) becomes (..., 5 K, 3), each tuple repeated for 5 steps (exactly
+    ``np.repeat(sequences, 5, axis=-2)``); a 10 Hz one is returned as it is (a float array).
+
+    Raises
+    ------
+    ValueError
+        If ``frequency_hz`` does not divide 10 (see :func:`hold_steps_for`).
+    """
+    hold = hold_steps_for(frequency_hz)
+    array = np.asarray(sequences, dtype=float)
+    return array if hold == 1 else hold_controls(array, hold)
 
 
 def _rollout(
@@ -442,6 +488,9 @@ def refine(
     pid_control: np.ndarray | Control | None,
     speed: float,
     config: RefinementConfig | None = None,
+    *,
+    ctrl_hz: int = 2,
+    proposal_hz: int = 10,
 ) -> RefinementResult:
     """Nearest-neighbour matching (Algorithm 1) and the brake-vote ensemble.
 
@@ -449,15 +498,20 @@ def refine(
     ----------
     trajectory : ndarray, shape (6, 2)
         pi_traj's T: ego-frame waypoints at 0.5 .. 3.0 s.
-    ctrl_seq : ndarray, shape (4, 3)
-        pi_ctrl's 2 Hz tuples ``C^1 .. C^4`` (brake in {0, 1}).
-    proposals : ndarray, shape (N, 10, 3)
-        pi_dp's 10 Hz control tuples (brake in {0, 1}).
+    ctrl_seq : ndarray, shape (K, 3)
+        pi_ctrl's tuples ``C^1 .. C^K`` at ``ctrl_hz`` (brake in {0, 1}): by default four at
+        2 Hz.
+    proposals : ndarray, shape (N, L, 3)
+        pi_dp's control tuples at ``proposal_hz`` (brake in {0, 1}): by default ten at 10 Hz.
     pid_control : ndarray (3,) or Control
         PID(T) (its brake may be fractional, see :func:`brake_vote`).
     speed : float
         Current speed [m/s].
     config : RefinementConfig, optional
+    ctrl_hz, proposal_hz : int
+        Rates of ``ctrl_seq`` and ``proposals`` [Hz] (2 or 10; any divisor of 10): before the
+        rollouts and the matching, each tuple is held for ``10 / rate`` steps of 0.1 s
+        (:func:`to_policy_rate`). The candidates are the sequences' first tuples either way.
 
     Inputs that the configured candidates do not use may be None (proposals without
     ``dp_*``; ``ctrl_seq`` without ``ctrl``/``dp_ctrl``; ``pid_control`` without ``pid``; the
@@ -466,13 +520,17 @@ def refine(
     Returns
     -------
     RefinementResult
+        Its rollouts are those of the 10 Hz (held) sequences.
 
     Raises
     ------
     ValueError
-        Naming the input that is missing, mis-shaped, non-finite or out of range.
+        Naming the input that is missing, mis-shaped, non-finite or out of range, or a rate
+        that does not divide 10.
     """
     cfg = config if config is not None else RefinementConfig()
+    ctrl_hold = hold_steps_for(ctrl_hz, "ctrl_hz")
+    proposal_hold = hold_steps_for(proposal_hz, "proposal_hz")
     used = set(cfg.candidates)
     speed = _finite_number("speed", speed)
     required = {
@@ -502,9 +560,11 @@ def refine(
         raw = pid_control.as_array() if isinstance(pid_control, Control) else pid_control
         pid = _check_tuples("pid_control", _check_array("pid_control", raw, (3,)), False)
 
-    groups = ([props] if props is not None else []) + (
-        [hold_controls(ctrl)[None]] if ctrl is not None else []
-    )
+    groups = (
+        [props if proposal_hold == 1 else hold_controls(props, proposal_hold)]
+        if props is not None
+        else []
+    ) + ([hold_controls(ctrl, ctrl_hold)[None]] if ctrl is not None else [])
     rolled = rollout_batch(groups, speed) if groups else []
     prop_roll = rolled[0] if props is not None else None
     ctrl_roll = rolled[-1][0] if ctrl is not None else None

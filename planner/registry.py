@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from pathlib import Path
 
 from planner.policy import Policy
 
@@ -45,7 +46,7 @@ def _learned(kind: str) -> Callable[[], Policy]:
             "mpc-projection-matched": lambda: mpc_projection.MPCProjectionPolicy(
                 "mpc-osqp", target="matched"
             ),
-            "hydranext": hydranext.HydraNeXtPolicy,
+            "hydranext": lambda: _variant({}),
         }
         return builders[kind]()
 
@@ -79,17 +80,32 @@ POLICIES: dict[str, Callable[[], Policy]] = {
 POLICY_NAMES: tuple[str, ...] = tuple(POLICIES)
 
 
-VARIANT_KEYS: dict[str, type] = {
+def _checkpoint_dir(value: str) -> str:
+    """Check a ``ckpt=`` value: a non-empty directory (its checkpoint is checked on build)."""
+    if not value:
+        raise ValueError("empty checkpoint directory")
+    return value
+
+
+VARIANT_KEYS: dict[str, Callable[[str], object]] = {
     "tau": int,
     "n": int,
     "sampler": str,
     "steps": int,
     "matching": str,
     "proposals": str,
+    "brake": float,
+    "ckpt": _checkpoint_dir,
 }
 """Settings a ``hydranext@key=value,...`` variant may change (ablations): brake votes, number of
 proposals, diffusion sampler and its steps, matching distance, where proposals come from
-(``dp``: the diffusion policy, ``ctrl``: the control decoder's top-N tuples)."""
+(``dp``: the diffusion policy, ``ctrl``: the control decoder's top-N tuples), pi_ctrl's brake
+probability threshold, and the checkpoint directory (``ckpt=checkpoints/freq-2-2``: relative to
+the working directory, without commas; its weights' SHA-256 is the variant's
+:func:`policy_version`, so cached episodes of another checkpoint are recomputed). ``tau`` and
+``brake`` default to the tuning file (:mod:`planner.tuning`), ``ckpt`` to
+:func:`learned.policies.checkpoint_path`, the others to the checkpoint and
+:class:`RefinementConfig`."""
 
 
 def parse_policy_name(name: str) -> tuple[str, dict]:
@@ -128,38 +144,70 @@ def parse_policy_name(name: str) -> tuple[str, dict]:
 
 
 def _variant(settings: dict) -> Policy:
+    """Build ``hydranext`` with the tuning file's tau and brake threshold, ``settings`` first."""
     from planner.hydranext import HydraNeXtPolicy
     from planner.refinement import RefinementConfig
+    from planner.tuning import load_tuning
 
+    checkpoint = settings.get("ckpt")
+    if checkpoint is not None and not (Path(checkpoint) / "config.json").is_file():
+        raise ValueError(
+            f"hydranext@ckpt={checkpoint}: no checkpoint in {checkpoint!r}; create it with "
+            f"`hydranext train --data data/train --out {checkpoint}` (with --ctrl-hz / --dp-hz "
+            "for the frequency study, see `hydranext ablate frequency --help`)"
+        )
+    tuning = load_tuning()
     refinement = RefinementConfig(
-        tau=settings.get("tau", 2), matching=settings.get("matching", "trajectory")
+        tau=settings.get("tau", tuning.tau), matching=settings.get("matching", "trajectory")
     )
     return HydraNeXtPolicy(
+        checkpoint=checkpoint,
         refinement=refinement,
         num_proposals=settings.get("n"),
         sampler=settings.get("sampler"),
         inference_steps=settings.get("steps"),
         proposal_source=settings.get("proposals", "dp"),
+        brake_threshold=settings.get("brake", tuning.brake_threshold),
     )
+
+
+def _tuning_version(settings: dict) -> str:
+    """Return the tuned settings ``hydranext@settings`` uses that differ from the defaults.
+
+    Empty when the tuning file leaves the policy as it was before the file existed (tau 2,
+    the checkpoint's threshold), so that cached episodes of that behaviour stay valid.
+    """
+    from planner.tuning import load_tuning
+
+    tuning = load_tuning()
+    parts = []
+    if "tau" not in settings and tuning.tau != 2:
+        parts.append(f"tau={tuning.tau}")
+    if "brake" not in settings and tuning.brake_threshold is not None:
+        parts.append(f"brake={tuning.brake_threshold}")
+    return f"+tuning({','.join(parts)})" if parts else ""
 
 
 def policy_version(name: str) -> str:
     """Return what ``name``'s behaviour depends on beyond its code: the checkpoint's hash.
 
     Empty for rule-based policies and when no checkpoint exists yet (building the policy then
-    fails with the message that says how to train one).
+    fails with the message that says how to train one). ``hydranext`` and its variants add the
+    tuned settings they take from the tuning file when these are not the defaults.
     """
-    if parse_policy_name(name)[0] not in LEARNED_POLICIES:
+    base, settings = parse_policy_name(name)
+    if base not in LEARNED_POLICIES:
         return ""
     import json
 
     from learned.policies import checkpoint_path
 
-    config = checkpoint_path() / "config.json"
+    config = checkpoint_path(settings.get("ckpt")) / "config.json"
     try:
-        return str(json.loads(config.read_text()).get("weights_sha256", ""))
+        sha = str(json.loads(config.read_text()).get("weights_sha256", ""))
     except (OSError, ValueError):
         return ""
+    return sha + (_tuning_version(settings) if base == "hydranext" else "")
 
 
 def make_policy(name: str) -> Policy:
