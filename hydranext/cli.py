@@ -251,6 +251,17 @@ def _openloop(args: argparse.Namespace) -> int:
 DEMO_POLICIES = "expert,traj+pid,ctrl,dp-rand,hydranext"
 
 
+def _calibrate(args: argparse.Namespace) -> int:
+    from learned.train import recalibrate
+
+    try:
+        recalibrate(args.checkpoint, args.data)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"hydranext calibrate: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
 def _train_command(path: str, ctrl_hz: int, dp_hz: int) -> str:
     """Return the ``hydranext train`` command that writes a (ctrl_hz, dp_hz) checkpoint."""
     flags = f" --ctrl-hz {ctrl_hz} --dp-hz {dp_hz}" if (ctrl_hz, dp_hz) != (2, 10) else ""
@@ -503,6 +514,17 @@ def build_parser() -> argparse.ArgumentParser:
         help="allow evaluation-range seeds (held-out data for open-loop reports only)",
     )
     col.set_defaults(func=_collect)
+
+    cal = sub.add_parser(
+        "calibrate",
+        help="redo a checkpoint's brake-threshold and score-weight calibration on its "
+        "validation episodes",
+    )
+    cal.add_argument(
+        "--checkpoint", default="checkpoints/hydranext", help="checkpoint (%(default)s)"
+    )
+    cal.add_argument("--data", default="data/train", help="its collection (%(default)s)")
+    cal.set_defaults(func=_calibrate)
 
     tr = sub.add_parser("train", help="train pi_traj, pi_ctrl and pi_dp on a collection")
     tr.add_argument("--data", default="data/train", help="collection directory (%(default)s)")

@@ -428,18 +428,27 @@ def calibrate_brake_threshold(model: HydraModel, data: TrainingSet) -> dict:
 SCORE_WEIGHT_GRID = (0.1, 0.3, 1.0, 3.0)
 """Values tried for each metric head's weight (the imitation weight stays at 0.5)."""
 
+MAX_L2_RATIO = 1.2
+"""Largest mean L2 to the expert, relative to the release weights', a calibrated score may have."""
+
 
 @torch.no_grad()
-def calibrate_score_weights(model: HydraModel, data: TrainingSet) -> dict:
+def calibrate_score_weights(
+    model: HydraModel, data: TrainingSet, max_l2_ratio: float = MAX_L2_RATIO
+) -> dict:
     """Pick pi_traj's inference-score weights on held-out episodes.
 
     The rule: with the imitation weight at the release's 0.5, every combination of
     ``SCORE_WEIGHT_GRID`` for the three metric heads is scored by the fraction of validation
     samples whose selected anchor passes all three metric labels (no collision, lane keeping,
-    progress: the per-anchor labels computed from the logged futures); the best combination
-    wins, ties going to the smaller L2 distance to the expert's trajectory. The release's
-    weights (0.1 each) are one of the candidates, so calibration never scores worse than them
-    on the validation set.
+    progress: the per-anchor labels computed from the logged futures). Among the combinations
+    whose mean L2 distance to the expert's trajectory stays within ``max_l2_ratio`` of the
+    release weights' (0.1 each), the one with the highest pass rate wins, ties going to the
+    smaller L2. Without the distance bound the heaviest metric weights win and the selected
+    anchors leave the expert far behind (3.3 m mean L2 against 0.8 m on the first collection
+    it was tried on): the labels judge an anchor against the logged futures of traffic that
+    reacted to the expert, not to that anchor. The release's weights are always admissible, so
+    calibration never scores worse than them on the validation set.
 
     Returns
     -------
@@ -480,6 +489,8 @@ def calibrate_score_weights(model: HydraModel, data: TrainingSet) -> dict:
     best_weights, best = (0.1, 0.1, 0.1), release
     for weights in itertools.product(SCORE_WEIGHT_GRID, repeat=3):
         result = evaluate(weights)
+        if result[1] > max_l2_ratio * release[1] + 1e-9:
+            continue
         if result[0] > best[0] + 1e-9 or (abs(result[0] - best[0]) <= 1e-9 and result[1] < best[1]):
             best_weights, best = weights, result
     model.train()
@@ -489,8 +500,86 @@ def calibrate_score_weights(model: HydraModel, data: TrainingSet) -> dict:
         "pass_rate": best[0],
         "l2": best[1],
         "release": {"pass_rate": release[0], "l2": release[1]},
+        "max_l2_ratio": float(max_l2_ratio),
         "samples": n,
     }
+
+
+def recalibrate(
+    checkpoint_dir: str | os.PathLike, data_dir: str | os.PathLike, progress: bool = True
+) -> dict:
+    """Redo a checkpoint's calibrations on its validation episodes and rewrite its config.
+
+    The brake threshold (:func:`calibrate_brake_threshold`) and the inference-score weights
+    (:func:`calibrate_score_weights`) are chosen again with the current rules; the weights file
+    is left as it is. The validation episodes are the ones training held out (same split seed
+    and fraction), so ``data_dir`` must be the collection the checkpoint was trained on.
+
+    Parameters
+    ----------
+    checkpoint_dir : path
+        A checkpoint directory (``hydranext train``).
+    data_dir : path
+        Its training collection.
+    progress : bool
+        Print what was chosen.
+
+    Returns
+    -------
+    dict
+        ``brake_calibration`` and ``score_calibration``.
+
+    Raises
+    ------
+    ValueError
+        If ``data_dir`` is not the checkpoint's collection, or it holds no validation episodes.
+    """
+    from learned.checkpoint import CONFIG_NAME
+    from learned.collect import load_collection
+    from sim.files import atomic_write_text
+
+    model, record = load_model(checkpoint_dir)
+    arrays, manifest = load_collection(data_dir)
+    if manifest["content_hash"] != record["data"]["content_hash"]:
+        raise ValueError(
+            f"{data_dir} holds collection {manifest['content_hash'][:12]}, but "
+            f"{checkpoint_dir} was trained on {record['data']['content_hash'][:12]}"
+        )
+    train_cfg = record["train"]
+    cfg = TrainConfig(
+        vocab_size=int(train_cfg["vocab_size"]),
+        seed=int(train_cfg["seed"]),
+        val_fraction=float(train_cfg["val_fraction"]),
+    )
+    work = Path(checkpoint_dir) / "work"
+    work.mkdir(parents=True, exist_ok=True)
+    anchors, labels = vocabulary_and_labels(arrays, cfg, work, manifest["content_hash"], progress)
+    if not np.allclose(anchors, model.pi_traj.anchors.numpy(), atol=1e-5):
+        raise ValueError(f"the vocabulary rebuilt from {data_dir} differs from the checkpoint's")
+    _, val_idx = episode_split(arrays, cfg.val_fraction, cfg.seed)
+    if val_idx.size == 0:
+        raise ValueError(f"{checkpoint_dir} was trained without validation episodes")
+    val_set = TrainingSet(arrays, labels, val_idx)
+    brake = calibrate_brake_threshold(model, val_set)
+    score = calibrate_score_weights(model, val_set)
+    model_cfg = ModelConfig.from_json(record["model"])
+    model_cfg = dataclasses.replace(
+        model_cfg,
+        ctrl=dataclasses.replace(model_cfg.ctrl, brake_threshold=brake["threshold"]),
+        traj=dataclasses.replace(model_cfg.traj, score=ScoreWeights(**score["weights"])),
+    )
+    record = {**record, "model": model_cfg.to_json()}
+    record["brake_calibration"], record["score_calibration"] = brake, score
+    text = json.dumps(record, indent=2, sort_keys=True) + "\n"
+    atomic_write_text(Path(checkpoint_dir) / CONFIG_NAME, text)
+    if progress:
+        print(f"brake threshold {brake['threshold']} (F1 {brake['f1']:.3f})")
+        print(
+            f"score weights {score['weights']}: pass rate {score['pass_rate']:.3f}, "
+            f"L2 {score['l2']:.2f} m (release weights {score['release']['pass_rate']:.3f}, "
+            f"{score['release']['l2']:.2f} m)"
+        )
+    return {"brake_calibration": brake, "score_calibration": score}
 
 
 def _json_config(cfg: TrainConfig) -> dict:

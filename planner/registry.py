@@ -189,7 +189,10 @@ def _tuning_version(settings: dict) -> str:
 
 
 def policy_version(name: str) -> str:
-    """Return what ``name``'s behaviour depends on beyond its code: the checkpoint's hash.
+    """Return what ``name``'s behaviour depends on beyond its code: the checkpoint's hashes.
+
+    The weights' SHA-256 and a hash of the model config (which holds the calibrated brake
+    threshold and inference-score weights, changed by ``hydranext calibrate``).
 
     Empty for rule-based policies and when no checkpoint exists yet (building the policy then
     fails with the message that says how to train one). ``hydranext`` and its variants add the
@@ -202,12 +205,18 @@ def policy_version(name: str) -> str:
 
     from learned.policies import checkpoint_path
 
+    import hashlib
+
     config = checkpoint_path(settings.get("ckpt")) / "config.json"
     try:
-        sha = str(json.loads(config.read_text()).get("weights_sha256", ""))
+        record = json.loads(config.read_text())
     except (OSError, ValueError):
         return ""
-    return sha + (_tuning_version(settings) if base == "hydranext" else "")
+    sha = str(record.get("weights_sha256", ""))
+    # the calibrated brake threshold and score weights live in the config, not the weights
+    model = json.dumps(record.get("model", {}), sort_keys=True).encode()
+    version = f"{sha}+model-{hashlib.sha256(model).hexdigest()[:12]}"
+    return version + (_tuning_version(settings) if base == "hydranext" else "")
 
 
 def make_policy(name: str) -> Policy:

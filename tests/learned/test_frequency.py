@@ -160,7 +160,8 @@ def test_shipped_checkpoint_drives_as_before(scene, monkeypatch):
         last.refinement.j,
     )
     sha = json.loads((DEFAULT_CHECKPOINT / "config.json").read_text())["weights_sha256"]
-    assert policy_version(f"hydranext@ckpt={DEFAULT_CHECKPOINT}") == sha
+    assert policy_version(f"hydranext@ckpt={DEFAULT_CHECKPOINT}") == policy_version("traj+pid")
+    assert policy_version("traj+pid").startswith(sha + "+model-")
 
 
 # ----------------------------------------------------------------------------- hold
@@ -218,7 +219,9 @@ def test_ckpt_variant_drives_a_closed_loop_episode(key, checkpoints, short_episo
     assert last.refinement.proposal_rollouts.shape == (n, dp_len + 1, 4)
     assert last.refinement.ctrl_rollout.shape == (ctrl_len * hold_steps(ctrl_hz) + 1, 4)
     sha = load_checkpoint(checkpoints[key])[1]["weights_sha256"]
-    assert policy_version(name) == sha != policy_version("hydranext")
+    assert policy_version(name).startswith(sha) and policy_version(name) != policy_version(
+        "hydranext"
+    )
 
 
 # ----------------------------------------------------------------------------- CLI

@@ -249,3 +249,40 @@ def test_score_calibration_matches_a_direct_count(checkpoint, collection):
         passed += int(index.item()) % 2 == 1
     assert result["pass_rate"] == pytest.approx(passed / len(data))
     assert result["pass_rate"] >= result["release"]["pass_rate"]
+
+
+def test_score_calibration_stays_near_the_expert(checkpoint):
+    calibration = load_checkpoint(checkpoint)[1]["score_calibration"]
+    bound = calibration["max_l2_ratio"] * calibration["release"]["l2"]
+    assert calibration["l2"] <= bound + 1e-6
+
+
+def test_recalibrate_rewrites_the_config_only(checkpoint, collection, tmp_path):
+    import shutil
+
+    data_dir, _ = collection
+    copy = tmp_path / "ckpt"
+    shutil.copytree(checkpoint, copy)
+    (copy / "config.json").write_text(
+        (copy / "config.json").read_text().replace('"score_calibration"', '"old_score"')
+    )
+    weights_before = (copy / WEIGHTS_NAME).read_bytes()
+    result = train_mod.recalibrate(copy, data_dir, progress=False)
+    _, record = load_checkpoint(copy)
+    assert record["score_calibration"] == result["score_calibration"]
+    assert record["model"]["traj"]["score"] == result["score_calibration"]["weights"]
+    assert record["model"]["ctrl"]["brake_threshold"] == result["brake_calibration"]["threshold"]
+    assert (copy / WEIGHTS_NAME).read_bytes() == weights_before
+
+
+def test_recalibrate_refuses_another_collection(checkpoint, collection, tmp_path):
+    import shutil
+
+    data_dir, _ = collection
+    copy = tmp_path / "ckpt"
+    shutil.copytree(checkpoint, copy)
+    config = json.loads((copy / "config.json").read_text())
+    config["data"]["content_hash"] = "0" * 64
+    (copy / "config.json").write_text(json.dumps(config))
+    with pytest.raises(ValueError, match="trained on 000000000000"):
+        train_mod.recalibrate(copy, data_dir, progress=False)

@@ -24,7 +24,8 @@ def test_variant_settings_reach_the_planner(monkeypatch):
 def test_learned_policies_are_versioned_by_the_checkpoint(monkeypatch):
     monkeypatch.delenv("HYDRANEXT_CHECKPOINT", raising=False)
     sha = json.loads((DEFAULT_CHECKPOINT / "config.json").read_text())["weights_sha256"]
-    assert policy_version("hydranext@tau=1") == policy_version("traj+pid") == sha
+    version = policy_version("traj+pid")
+    assert policy_version("hydranext@tau=1") == version and version.startswith(sha + "+model-")
     assert policy_version("expert") == ""
 
 

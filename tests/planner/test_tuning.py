@@ -123,12 +123,14 @@ def test_brake_variant_is_parsed_and_checked():
 
 def test_policy_version_follows_the_tuning(tmp_path, monkeypatch):
     sha = json.loads((DEFAULT_CHECKPOINT / "config.json").read_text())["weights_sha256"]
-    assert policy_version("hydranext") == sha  # shipped defaults: old caches stay valid
+    base = policy_version("traj+pid")  # the checkpoint's hashes
+    assert base.startswith(sha)
+    assert policy_version("hydranext") == base  # shipped defaults: old caches stay valid
     monkeypatch.setenv(TUNING_ENV, _file(tmp_path, {"tau": 3, "brake_threshold": 0.45}))
-    assert policy_version("hydranext") == sha + "+tuning(tau=3,brake=0.45)"
-    assert policy_version("hydranext@tau=1") == sha + "+tuning(brake=0.45)"
-    assert policy_version("hydranext@tau=1,brake=0.5") == sha
-    assert policy_version("traj+pid") == sha
+    assert policy_version("hydranext") == base + "+tuning(tau=3,brake=0.45)"
+    assert policy_version("hydranext@tau=1") == base + "+tuning(brake=0.45)"
+    assert policy_version("hydranext@tau=1,brake=0.5") == base
+    assert policy_version("traj+pid") == base
 
 
 def _observation():
