@@ -14,7 +14,8 @@ def atomic_write(path: str | os.PathLike, write: Callable[[str], None]) -> Path:
 
     The temporary name keeps ``path``'s suffix, so writers that choose a format by extension
     (``np.savez``, imageio) behave as they would on ``path``. On any failure the temporary file
-    is removed and ``path`` is left as it was. Parent directories are created.
+    is removed and ``path`` is left as it was. Parent directories are created. The file gets
+    the permissions the process's umask gives a newly created file.
 
     Parameters
     ----------
@@ -33,6 +34,10 @@ def atomic_write(path: str | os.PathLike, write: Callable[[str], None]) -> Path:
     os.close(fd)
     try:
         write(tmp)
+        # mkstemp creates the file for its owner only; give it the mode a plain open() would
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
