@@ -201,11 +201,10 @@ def policy_version(name: str) -> str:
     base, settings = parse_policy_name(name)
     if base not in LEARNED_POLICIES:
         return ""
+    import hashlib
     import json
 
     from learned.policies import checkpoint_path
-
-    import hashlib
 
     config = checkpoint_path(settings.get("ckpt")) / "config.json"
     try:
