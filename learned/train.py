@@ -39,6 +39,19 @@ from learned.pi_ctrl import check_frequency
 from learned.pi_traj import ScoreWeights
 from sim.files import atomic_write
 
+POSITIVE_INT_FIELDS = (
+    "steps",
+    "batch_size",
+    "traj_batch_size",
+    "vocab_size",
+    "d_model",
+    "log_every",
+    "eval_every",
+    "checkpoint_every",
+    "threads",
+)
+"""The :class:`TrainConfig` fields that must be integers >= 1."""
+
 
 @dataclass(frozen=True)
 class TrainConfig:
@@ -107,17 +120,7 @@ class TrainConfig:
             object.__setattr__(self, "losses", LossWeights(**self.losses))
         check_frequency("ctrl_hz", self.ctrl_hz)
         check_frequency("dp_hz", self.dp_hz)
-        for name in (
-            "steps",
-            "batch_size",
-            "traj_batch_size",
-            "vocab_size",
-            "d_model",
-            "log_every",
-            "eval_every",
-            "checkpoint_every",
-            "threads",
-        ):
+        for name in POSITIVE_INT_FIELDS:
             value = getattr(self, name)
             if isinstance(value, bool) or not (isinstance(value, int) and value >= 1):
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")

@@ -15,23 +15,13 @@ from learned.encoder import SceneEncoderConfig
 from learned.model import ModelConfig
 from learned.pi_ctrl import ControlDecoderConfig
 from learned.pi_dp import DiffusionPolicyConfig
-from learned.train import TrainConfig
+from learned.train import POSITIVE_INT_FIELDS, TrainConfig
 
 SETTINGS = settings(max_examples=40, deadline=None)
 SCENARIO = "hydranext/brake-lead-v0"
 non_finite = st.sampled_from([math.nan, math.inf, -math.inf])
 
-POSITIVE_INTS = (
-    "steps",
-    "batch_size",
-    "traj_batch_size",
-    "vocab_size",
-    "d_model",
-    "log_every",
-    "eval_every",
-    "checkpoint_every",
-    "threads",
-)
+POSITIVE_INTS = POSITIVE_INT_FIELDS
 not_positive_int = st.one_of(
     st.integers(-100, 0), st.floats(0.5, 50.5), st.just(True), st.just("10"), st.none()
 )
