@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from numbers import Real
 
 import numpy as np
 
@@ -49,7 +50,7 @@ class Control:
             raise ValueError(f"brake must be 0 or 1, got {self.brake!r}")
         for name, low in (("throttle", 0.0), ("steer", -1.0)):
             value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value)):
+            if not (isinstance(value, Real) and math.isfinite(value)):  # numpy scalars too
                 raise ValueError(f"{name} must be a finite number, got {value!r}")
             if not low <= value <= 1.0:
                 raise ValueError(f"{name} must lie in [{low}, 1], got {value!r}")

@@ -87,14 +87,46 @@ def _checkpoint_dir(value: str) -> str:
     return value
 
 
+def _int_in(low: int, high: int | None = None) -> Callable[[str], int]:
+    """Return a converter to an integer in ``[low, high]`` (no upper bound for ``None``)."""
+
+    def convert(value: str) -> int:
+        number = int(value)
+        if number < low or (high is not None and number > high):
+            upper = "" if high is None else f" and <= {high}"
+            raise ValueError(f"must be >= {low}{upper}")
+        return number
+
+    return convert
+
+
+def _one_of(*choices: str) -> Callable[[str], str]:
+    """Return a converter that accepts only ``choices``."""
+
+    def convert(value: str) -> str:
+        if value not in choices:
+            raise ValueError(f"must be one of {', '.join(choices)}")
+        return value
+
+    return convert
+
+
+def _probability(value: str) -> float:
+    """Convert ``value`` to a float strictly between 0 and 1."""
+    number = float(value)
+    if not 0.0 < number < 1.0:
+        raise ValueError("must lie in (0, 1)")
+    return number
+
+
 VARIANT_KEYS: dict[str, Callable[[str], object]] = {
-    "tau": int,
-    "n": int,
-    "sampler": str,
-    "steps": int,
-    "matching": str,
-    "proposals": str,
-    "brake": float,
+    "tau": _int_in(1, 4),
+    "n": _int_in(1),
+    "sampler": _one_of("ddim", "ddpm"),
+    "steps": _int_in(1),
+    "matching": _one_of("trajectory", "release"),
+    "proposals": _one_of("dp", "ctrl"),
+    "brake": _probability,
     "ckpt": _checkpoint_dir,
 }
 """Settings a ``hydranext@key=value,...`` variant may change (ablations): brake votes, number of
@@ -120,9 +152,11 @@ def parse_policy_name(name: str) -> tuple[str, dict]:
         For an unknown policy, a variant of a policy other than ``hydranext``, an unknown key
         or a value of the wrong type; the message names it.
     """
-    base, _, spec = str(name).partition("@")
+    base, at, spec = str(name).partition("@")
     if base not in POLICIES:
         raise ValueError(f"unknown policy {base!r}; choose from {', '.join(POLICY_NAMES)}")
+    if at and not spec.strip():
+        raise ValueError(f"empty variant in {name!r}; use {base}@key=value[,key=value]")
     if not spec:
         return base, {}
     if base != "hydranext":
@@ -136,10 +170,12 @@ def parse_policy_name(name: str) -> tuple[str, dict]:
                 f"bad variant setting {item!r} in {name!r}; use key=value with key in "
                 f"{', '.join(VARIANT_KEYS)}"
             )
+        if key in settings:
+            raise ValueError(f"variant setting {key!r} given twice in {name!r}")
         try:
             settings[key] = VARIANT_KEYS[key](value.strip())
         except ValueError as exc:
-            raise ValueError(f"bad value for {key!r} in {name!r}: {value!r}") from exc
+            raise ValueError(f"bad value for {key!r} in {name!r}: {value!r} ({exc})") from exc
     return base, settings
 
 

@@ -181,7 +181,7 @@ def test_unknown_variant_key(key, value):
 
 @SETTINGS
 @given(
-    st.sampled_from([k for k, kind in VARIANT_KEYS.items() if kind in (int, float)]),
+    st.sampled_from(["tau", "n", "steps", "brake"]),  # the numeric settings
     st.text(alphabet="abcxyz!?", min_size=1, max_size=5),
 )
 def test_variant_value_of_the_wrong_type(key, value):

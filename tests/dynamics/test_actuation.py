@@ -112,3 +112,9 @@ def test_control_tuple_validation():
 def test_invalid_map_parameters(field, value):
     with pytest.raises(ValueError, match=field):
         ActuationMap(**{field: value})
+
+
+def test_control_takes_numpy_scalars():
+    control = Control(0, np.float32(0.25), np.float64(-0.5))
+    assert control.throttle == 0.25 and isinstance(control.throttle, float)
+    assert control.steer == -0.5

@@ -32,8 +32,16 @@ def test_learned_policies_are_versioned_by_the_checkpoint(monkeypatch):
 @pytest.mark.parametrize(
     "bad, match",
     [
-        ("hydranext@tau=0", "tau must lie"),
-        ("hydranext@proposals=x", "proposal_source"),
+        ("hydranext@tau=0", r"'tau'.*'0' \(must be >= 1 and <= 4\)"),
+        ("hydranext@tau=5", r"'tau'.*'5'"),
+        ("hydranext@n=0", r"'n'.*'0' \(must be >= 1\)"),
+        ("hydranext@steps=-2", r"'steps'.*'-2'"),
+        ("hydranext@sampler=euler", r"'euler' \(must be one of ddim, ddpm\)"),
+        ("hydranext@matching=x", r"'matching'.*'x'"),
+        ("hydranext@proposals=x", r"'proposals'.*'x' \(must be one of dp, ctrl\)"),
+        ("hydranext@brake=1.5", r"'brake'.*'1.5'"),
+        ("hydranext@tau=1,tau=2", "given twice"),
+        ("hydranext@", "empty variant"),
         ("hydranext@n", "bad variant setting"),
         ("expert@tau=1", "only hydranext"),
     ],

@@ -117,8 +117,8 @@ def test_brake_variant_is_parsed_and_checked():
     )
     with pytest.raises(ValueError, match="bad value for 'brake'.*'x'"):
         parse_policy_name("hydranext@brake=x")
-    with pytest.raises(ValueError, match=r"brake_threshold must lie in \(0, 1\), got 1.5"):
-        make_policy("hydranext@brake=1.5")
+    with pytest.raises(ValueError, match=r"'brake'.*'1.5' \(must lie in \(0, 1\)\)"):
+        parse_policy_name("hydranext@brake=1.5")
 
 
 def test_policy_version_follows_the_tuning(tmp_path, monkeypatch):
