@@ -9,7 +9,7 @@ rotation of the road and never its mirror image.
 
 A refinement step of :class:`planner.hydranext.HydraNeXtPolicy` is kept as a :class:`Snapshot`
 (the observation, ``policy.last``, the step's ``PolicyOutput.info`` and the vehicles around) by
-:class:`RecordingPolicy` while :func:`sim.runner.run_episode` drives, and drawn by
+:class:`SnapshotRecorder` while :func:`sim.runner.run_episode` drives, and drawn by
 :func:`draw_refinement`: the scene, the N diffusion proposals rolled out, the predicted
 trajectory T, the matched proposals i and j, and the final control.
 
@@ -329,7 +329,7 @@ class Snapshot:
         return np.asarray(self.observation.ego_state, dtype=float)[:3]
 
 
-class RecordingPolicy:
+class SnapshotRecorder:
     """Wrap a policy and keep a :class:`Snapshot` of the steps ``keep`` selects.
 
     Parameters
@@ -391,7 +391,7 @@ def record_episode(
     """
     from sim.runner import run_episode
 
-    recorder = RecordingPolicy(policy, keep)
+    recorder = SnapshotRecorder(policy, keep)
     result = run_episode(recorder, scenario_id, seed)
     return result, recorder.snapshots
 

@@ -21,8 +21,8 @@ from sim.observation import ObservationBuilder  # noqa: E402
 from sim.runner import run_episode  # noqa: E402
 from sim.scenarios import make_env  # noqa: E402
 from sim.visual import (  # noqa: E402
-    RecordingPolicy,
     Snapshot,
+    SnapshotRecorder,
     box_corners,
     draw_boxes,
     draw_observation_lanes,
@@ -197,7 +197,7 @@ def test_recording_policy_keeps_the_selected_steps(monkeypatch):
     monkeypatch.setattr(
         sim.scenarios, "make_env", functools.partial(sim.scenarios.make_env, time_limit_s=1.0)
     )
-    recorder = RecordingPolicy(make_policy("lane-pid"), keep=lambda step, out: step % 4 == 0)
+    recorder = SnapshotRecorder(make_policy("lane-pid"), keep=lambda step, out: step % 4 == 0)
     result = run_episode(recorder, SCENARIO, SEED)
     assert result.trace.policy == "lane-pid"
     steps = len(result.trace.controls)
