@@ -212,6 +212,7 @@ def _train(args: argparse.Namespace) -> int:
             threads=args.threads,
             ctrl_hz=args.ctrl_hz,
             dp_hz=args.dp_hz,
+            exclude_failed=args.exclude_failed,
             log_every=min(25, args.steps),
             eval_every=min(250, args.steps),
             checkpoint_every=min(250, args.steps),
@@ -539,6 +540,11 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--d-model", type=int, default=64)
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--threads", type=int, default=1, help="torch threads (%(default)s)")
+    tr.add_argument(
+        "--exclude-failed",
+        action="store_true",
+        help="train only on episodes the expert completed (validation keeps all)",
+    )
     tr.add_argument(
         "--ctrl-hz",
         type=int,

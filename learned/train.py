@@ -94,6 +94,9 @@ class TrainConfig:
     dp_hz : {2, 10}
         Rate of pi_dp's sequences: 10 Hz (10 steps, 1 s, on ``ctrl_seq``) or 2 Hz (4 steps,
         2 s, on ``ctrl``). Stored in the checkpoint's model config.
+    exclude_failed : bool
+        Train only on the episodes in which the expert succeeded (``manifest.json``'s
+        per-episode ``success``); validation keeps every held-out episode.
     """
 
     steps: int = 5000
@@ -114,12 +117,15 @@ class TrainConfig:
     losses: LossWeights = field(default_factory=LossWeights)
     ctrl_hz: int = 2
     dp_hz: int = 10
+    exclude_failed: bool = False
 
     def __post_init__(self) -> None:
         if isinstance(self.losses, dict):
             object.__setattr__(self, "losses", LossWeights(**self.losses))
         check_frequency("ctrl_hz", self.ctrl_hz)
         check_frequency("dp_hz", self.dp_hz)
+        if not isinstance(self.exclude_failed, bool):
+            raise ValueError(f"exclude_failed must be a bool, got {self.exclude_failed!r}")
         for name in POSITIVE_INT_FIELDS:
             value = getattr(self, name)
             if isinstance(value, bool) or not (isinstance(value, int) and value >= 1):
@@ -220,6 +226,41 @@ def _losses(
     return lt + lc + ld, {k: float(v) for k, v in parts.items()}
 
 
+def successful_samples(arrays: dict, manifest: dict, indices: np.ndarray) -> np.ndarray:
+    """Return the ``indices`` whose episode the expert completed without infraction.
+
+    Parameters
+    ----------
+    arrays : dict
+        Collection arrays (``scenario`` index and ``seed`` per sample).
+    manifest : dict
+        The collection's manifest (per-episode ``scenario`` id, ``seed`` and ``success``).
+    indices : ndarray of int
+        Sample indices to filter.
+
+    Raises
+    ------
+    ValueError
+        If no sample is left.
+    """
+    from sim.scenarios import SCENARIO_IDS
+
+    position = {sid: k for k, sid in enumerate(SCENARIO_IDS)}
+    good = {
+        (position[e["scenario"]], int(e["seed"]))
+        for shard in manifest["shards"]
+        for e in shard["episodes"]
+        if e["success"]
+    }
+    keys = zip(arrays["scenario"][indices].tolist(), arrays["seed"][indices].tolist(), strict=True)
+    kept = np.asarray([i for i, key in zip(indices, keys, strict=True) if key in good], dtype=int)
+    if kept.size == 0:
+        raise ValueError(
+            "exclude_failed leaves no training sample: the expert failed every episode"
+        )
+    return kept
+
+
 @torch.no_grad()
 def validate(model: HydraModel, data: TrainingSet, config: TrainConfig, seed: int) -> dict:
     """Return the mean validation losses over ``data`` (every sample, fixed diffusion noise)."""
@@ -272,6 +313,10 @@ def train(
     arrays, manifest = load_collection(data_dir)
     anchors, labels = vocabulary_and_labels(arrays, cfg, work, manifest["content_hash"], progress)
     train_idx, val_idx = episode_split(arrays, cfg.val_fraction, cfg.seed)
+    if cfg.exclude_failed:
+        train_idx = successful_samples(arrays, manifest, train_idx)
+        if progress:
+            print(f"training on {train_idx.size} samples of episodes the expert completed")
     train_set = TrainingSet(arrays, labels, train_idx)
     val_set = TrainingSet(arrays, labels, val_idx) if val_idx.size else None
 
@@ -592,11 +637,11 @@ def _json_config(cfg: TrainConfig) -> dict:
 def _resume_config(cfg: TrainConfig) -> dict:
     """Return the recipe a saved training state must match to be resumed.
 
-    The frequencies enter only when they differ from the defaults, so that a training state
-    saved before they existed (same recipe, 2 Hz / 10 Hz) still resumes.
+    The frequencies and ``exclude_failed`` enter only when they differ from the defaults, so
+    that a training state saved before they existed (same recipe) still resumes.
     """
     record = _json_config(cfg)
-    for name, default in (("ctrl_hz", 2), ("dp_hz", 10)):
+    for name, default in (("ctrl_hz", 2), ("dp_hz", 10), ("exclude_failed", False)):
         if record.get(name) == default:
             del record[name]
     return record

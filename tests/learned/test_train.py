@@ -286,3 +286,24 @@ def test_recalibrate_refuses_another_collection(checkpoint, collection, tmp_path
     (copy / "config.json").write_text(json.dumps(config))
     with pytest.raises(ValueError, match="trained on 000000000000"):
         train_mod.recalibrate(copy, data_dir, progress=False)
+
+
+def test_exclude_failed_keeps_only_completed_episodes(collection):
+    import copy
+
+    data_dir, manifest = collection
+    arrays = load_collection(data_dir)[0]
+    marked = copy.deepcopy(manifest)
+    episodes = [e for shard in marked["shards"] for e in shard["episodes"]]
+    for k, episode in enumerate(episodes):
+        episode["success"] = k == 0  # only the first episode counts as completed
+    first_seed = int(episodes[0]["seed"])
+    everything = np.arange(arrays["step"].shape[0])
+    kept = train_mod.successful_samples(arrays, marked, everything)
+    np.testing.assert_array_equal(kept, everything[arrays["seed"] == first_seed])
+    for episode in episodes:
+        episode["success"] = False
+    with pytest.raises(ValueError, match="no training sample"):
+        train_mod.successful_samples(arrays, marked, everything)
+    with pytest.raises(ValueError, match="exclude_failed must be a bool"):
+        TrainConfig(exclude_failed="yes")
