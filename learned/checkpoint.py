@@ -53,8 +53,27 @@ def save_checkpoint(directory: str | os.PathLike, state: dict[str, torch.Tensor]
     record["format_version"] = FORMAT_VERSION
     record["weights_sha256"] = file_sha256(weights)
     record["tensors"] = {k: list(v.shape) for k, v in sorted(tensors.items())}
-    atomic_write_text(out / CONFIG_NAME, json.dumps(record, indent=2, sort_keys=True) + "\n")
+    write_config(out, record)
     return out
+
+
+def write_config(directory: str | os.PathLike, record: dict) -> Path:
+    """Write a checkpoint's ``config.json`` (atomically), leaving its weights as they are.
+
+    Parameters
+    ----------
+    directory : path
+        The checkpoint directory.
+    record : dict
+        The whole JSON-serialisable config, as :func:`read_config` returns it.
+
+    Returns
+    -------
+    pathlib.Path
+        The config file.
+    """
+    text = json.dumps(record, indent=2, sort_keys=True) + "\n"
+    return atomic_write_text(Path(directory) / CONFIG_NAME, text)
 
 
 def read_config(directory: str | os.PathLike) -> dict:

@@ -399,15 +399,7 @@ def train(
     model.pi_dp.load_state_dict(ema.module.state_dict())
     calibration, score_calibration = {}, {}
     if val_set is not None:
-        calibration = calibrate_brake_threshold(model, val_set)
-        ctrl_cfg = dataclasses.replace(model_cfg.ctrl, brake_threshold=calibration["threshold"])
-        model_cfg = dataclasses.replace(model_cfg, ctrl=ctrl_cfg)
-        if val_set.has_labels:
-            score_calibration = calibrate_score_weights(model, val_set)
-            weights = ScoreWeights(**score_calibration["weights"])
-            traj_cfg = dataclasses.replace(model_cfg.traj, score=weights)
-            model_cfg = dataclasses.replace(model_cfg, traj=traj_cfg)
-            model.pi_traj.cfg = traj_cfg
+        model_cfg, calibration, score_calibration = calibrate(model, model_cfg, val_set)
     record = {
         "code_version": CODE_VERSION,
         "model": model_cfg.to_json(),
@@ -553,6 +545,33 @@ def calibrate_score_weights(
     }
 
 
+def calibrate(
+    model: HydraModel, model_cfg: ModelConfig, val_set: TrainingSet
+) -> tuple[ModelConfig, dict, dict]:
+    """Calibrate the brake threshold and, with labels, the score weights on ``val_set``.
+
+    Returns
+    -------
+    model_cfg : ModelConfig
+        ``model_cfg`` with the chosen threshold and weights.
+    brake, score : dict
+        What :func:`calibrate_brake_threshold` and :func:`calibrate_score_weights` report
+        (``score`` is empty when ``val_set`` holds no labels).
+    """
+    brake = calibrate_brake_threshold(model, val_set)
+    model_cfg = dataclasses.replace(
+        model_cfg, ctrl=dataclasses.replace(model_cfg.ctrl, brake_threshold=brake["threshold"])
+    )
+    score: dict = {}
+    if val_set.has_labels:
+        score = calibrate_score_weights(model, val_set)
+        weights = ScoreWeights(**score["weights"])
+        model_cfg = dataclasses.replace(
+            model_cfg, traj=dataclasses.replace(model_cfg.traj, score=weights)
+        )
+    return model_cfg, brake, score
+
+
 def recalibrate(
     checkpoint_dir: str | os.PathLike, data_dir: str | os.PathLike, progress: bool = True
 ) -> dict:
@@ -582,9 +601,8 @@ def recalibrate(
     ValueError
         If ``data_dir`` is not the checkpoint's collection, or it holds no validation episodes.
     """
-    from learned.checkpoint import CONFIG_NAME
+    from learned.checkpoint import write_config
     from learned.collect import load_collection
-    from sim.files import atomic_write_text
 
     model, record = load_model(checkpoint_dir)
     arrays, manifest = load_collection(data_dir)
@@ -608,18 +626,10 @@ def recalibrate(
     if val_idx.size == 0:
         raise ValueError(f"{checkpoint_dir} was trained without validation episodes")
     val_set = TrainingSet(arrays, labels, val_idx)
-    brake = calibrate_brake_threshold(model, val_set)
-    score = calibrate_score_weights(model, val_set)
-    model_cfg = ModelConfig.from_json(record["model"])
-    model_cfg = dataclasses.replace(
-        model_cfg,
-        ctrl=dataclasses.replace(model_cfg.ctrl, brake_threshold=brake["threshold"]),
-        traj=dataclasses.replace(model_cfg.traj, score=ScoreWeights(**score["weights"])),
-    )
+    model_cfg, brake, score = calibrate(model, ModelConfig.from_json(record["model"]), val_set)
     record = {**record, "model": model_cfg.to_json()}
     record["brake_calibration"], record["score_calibration"] = brake, score
-    text = json.dumps(record, indent=2, sort_keys=True) + "\n"
-    atomic_write_text(Path(checkpoint_dir) / CONFIG_NAME, text)
+    write_config(checkpoint_dir, record)
     if progress:
         print(f"brake threshold {brake['threshold']} (F1 {brake['f1']:.3f})")
         print(
