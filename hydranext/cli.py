@@ -213,6 +213,7 @@ def _train(args: argparse.Namespace) -> int:
             ctrl_hz=args.ctrl_hz,
             dp_hz=args.dp_hz,
             exclude_failed=args.exclude_failed,
+            ego_status=args.ego_status,
             log_every=min(25, args.steps),
             eval_every=min(250, args.steps),
             checkpoint_every=min(250, args.steps),
@@ -544,6 +545,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--exclude-failed",
         action="store_true",
         help="train only on episodes the expert completed (validation keeps all)",
+    )
+    tr.add_argument(
+        "--ego-status",
+        choices=("status", "all"),
+        default="status",
+        help="ego features the encoder reads: status (speed, navigation, target, speed limit) "
+        "or all (also acceleration, yaw rate, wheel angle) (%(default)s)",
     )
     tr.add_argument(
         "--ctrl-hz",

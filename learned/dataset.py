@@ -11,10 +11,10 @@ from collections.abc import Iterator
 import numpy as np
 import torch
 
+from learned.labels import LABEL_KEYS
 from learned.schema import MODEL_INPUTS
 
 TARGETS = ("traj", "ctrl", "ctrl_seq")
-LABEL_KEYS = ("no_collision", "lane_keeping", "progress")
 
 
 def to_tensors(arrays: dict[str, np.ndarray], keys: tuple[str, ...]) -> dict[str, torch.Tensor]:

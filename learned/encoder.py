@@ -24,6 +24,10 @@ from learned.normalizer import FeatureNormalizer, NormalizerConfig
 from sim.observation import AGENT_FEATURES, EGO_FEATURES, LANE_FEATURES, ObservationConfig
 
 _OBS = ObservationConfig()
+STATUS_EGO_FEATURES = tuple(
+    f for f in EGO_FEATURES if f not in ("accel", "yaw_rate", "wheel_angle")
+)
+"""The ego features a new encoder reads (see ``SceneEncoderConfig.ego_features``)."""
 TYPE_EGO, TYPE_ROUTE, TYPE_AGENT, TYPE_LANE = range(4)
 EGO_TOKEN = 0
 """Index of the ego token in the token sequence."""
@@ -283,6 +287,12 @@ class SceneEncoderConfig:
         K, M, P, R of the inputs (``sim.observation.ObservationConfig``).
     normalizer : NormalizerConfig
         Options of the input normaliser (a dict is converted).
+    ego_features : tuple of str
+        The ego features the ego token is built from, a subset of
+        ``sim.observation.EGO_FEATURES`` in its order. The default is the paper's ego status
+        (speed and navigation command) plus the route target point and the speed limit; the
+        measured acceleration, yaw rate and wheel angle are left out, since they tell the model
+        what the expert did a step ago (the copycat shortcut of closed-loop imitation).
     """
 
     d_model: int = 64
@@ -296,8 +306,16 @@ class SceneEncoderConfig:
     lane_points: int = _OBS.lane_points
     route_points: int = _OBS.route_points
     normalizer: NormalizerConfig = field(default_factory=NormalizerConfig)
+    ego_features: tuple[str, ...] = STATUS_EGO_FEATURES
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "ego_features", tuple(self.ego_features))
+        order = [f for f in EGO_FEATURES if f in self.ego_features]
+        if not self.ego_features or order != list(self.ego_features):
+            raise ValueError(
+                f"ego_features must be a non-empty subset of {EGO_FEATURES} in that order, "
+                f"got {self.ego_features}"
+            )
         if isinstance(self.normalizer, Mapping):
             object.__setattr__(self, "normalizer", NormalizerConfig(**self.normalizer))
         if not isinstance(self.normalizer, NormalizerConfig):
@@ -346,7 +364,12 @@ class SceneEncoder(nn.Module):
         self.cfg = c = cfg if cfg is not None else SceneEncoderConfig()
         d = c.d_model
         self.normalizer = FeatureNormalizer(c.normalizer)
-        self.ego_mlp = mlp(len(EGO_FEATURES), d, d)
+        self.ego_mlp = mlp(len(c.ego_features), d, d)
+        self.register_buffer(
+            "ego_columns",
+            torch.tensor([EGO_FEATURES.index(f) for f in c.ego_features]),
+            persistent=False,
+        )
         self.route_mlp = mlp(2 * c.route_points, d, d)
         self.agent_mlp = mlp(len(AGENT_FEATURES), d, d)
         # per point: the lane features and the point's position along the polyline in [0, 1]
@@ -430,7 +453,7 @@ class SceneEncoder(nn.Module):
         b = self.check_batch(batch)
         x = self.normalizer(batch)
         agent_mask, lane_mask = x["agent_mask"], x["lane_mask"]
-        ego = self.ego_mlp(x["ego"])
+        ego = self.ego_mlp(x["ego"][:, self.ego_columns])
         route = self.route_mlp(x["route"].reshape(b, -1))
         agents = self.agent_mlp(x["agents"])
         pos = self.point_position.expand(*lane_mask.shape)[..., None]

@@ -41,6 +41,10 @@ progress
     of the sample with no_collision = 1 and lane_keeping = 1, over all anchors if none
     qualifies. An anchor gets 1 if its progress is at least ``progress_ratio * best``, and every
     anchor gets 1 where ``best < min_progress`` (no anchor can make progress).
+speed_limit
+    0 if a segment of the anchor is faster than the posted limit where it ends (the nearest
+    label-lane point's ``speed_limit``) by more than ``speed_tolerance``, unless the anchor is
+    slowing at ``speed_decel`` or harder from the ego's speed; see :mod:`learned.speed_labels`.
 
 Computation
 -----------
@@ -74,12 +78,14 @@ import numpy as np
 import torch
 
 from learned.schema import FUTURE_STEPS, POLICY_DT, TRAJ_DT, TRAJ_STEPS
+from learned.speed_labels import speed_limit_labels
 from learned.vocabulary import anchor_headings
-from sim.observation import AGENT_FEATURES, LANE_FEATURES
+from sim.observation import AGENT_FEATURES, EGO_FEATURES, LANE_FEATURES
 
-LABEL_KEYS = ("no_collision", "lane_keeping", "progress")
+LABEL_KEYS = ("no_collision", "lane_keeping", "progress", "speed_limit")
 """The keys of :func:`metric_labels`' result."""
 LABEL_INPUTS = (
+    "ego",
     "agents",
     "agent_mask",
     "agent_future",
@@ -121,6 +127,11 @@ class LabelConfig:
         Fraction of the best progress an anchor must reach, in [0, 1].
     min_progress : float
         Below this best progress [m] every anchor counts as progressing.
+    speed_tolerance : float
+        Relative margin above a speed limit that still passes (the infraction monitor allows
+        0.1 for 1 s; the label is stricter so that a passing anchor stays clear of it).
+    speed_decel : float
+        Deceleration [m/s^2] that excuses an anchor above the limit (it is slowing down).
     """
 
     ego_length: float = 5.0
@@ -130,6 +141,8 @@ class LabelConfig:
     max_heading_error: float = 0.6
     progress_ratio: float = 0.8
     min_progress: float = 1.0
+    speed_tolerance: float = 0.05
+    speed_decel: float = 3.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -141,13 +154,15 @@ class LabelConfig:
         for name in ("ego_length", "ego_width"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}")
-        for name in ("collision_margin", "lane_margin", "min_progress"):
+        for name in ("collision_margin", "lane_margin", "min_progress", "speed_tolerance"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         if not 0 < self.max_heading_error <= math.pi:
             raise ValueError(
                 f"max_heading_error must be in (0, pi], got {self.max_heading_error!r}"
             )
+        if self.speed_decel <= 0:
+            raise ValueError(f"speed_decel must be positive, got {self.speed_decel!r}")
         if not 0 <= self.progress_ratio <= 1:
             raise ValueError(f"progress_ratio must be in [0, 1], got {self.progress_ratio!r}")
 
@@ -170,6 +185,7 @@ def _check_arrays(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         raise ValueError(f"metric_labels: missing fields {missing}")
     out = {name: np.asarray(arrays[name]) for name in LABEL_INPUTS}
     expected = {
+        "ego": ("S", len(EGO_FEATURES)),
         "agents": ("S", "K", len(AGENT_FEATURES)),
         "agent_mask": ("S", "K"),
         "agent_future": ("S", "K", FUTURE_STEPS, 3),
@@ -653,8 +669,8 @@ def metric_labels(
     Returns
     -------
     dict of str to ndarray
-        ``"no_collision"``, ``"lane_keeping"`` and ``"progress"``, each float32 of shape
-        ``(S, V)``, 1.0 = good.
+        ``"no_collision"``, ``"lane_keeping"``, ``"progress"`` and ``"speed_limit"``, each
+        float32 of shape ``(S, V)``, 1.0 = good.
 
     Raises
     ------
@@ -698,6 +714,14 @@ def metric_labels(
     try:
         with torch.no_grad():
             _label_chunks(anc, arr, order, chunk, cfg, tensor, out)
+            out["speed_limit"][:] = speed_limit_labels(
+                a,
+                arr["ego"],
+                arr["label_lanes"],
+                arr["label_lane_mask"],
+                cfg.speed_tolerance,
+                cfg.speed_decel,
+            )
     finally:
         torch.set_num_threads(previous)
     return out

@@ -26,7 +26,12 @@ try:  # torchvision is optional; the fallback below is the same formula
 except ImportError:  # pragma: no cover - depends on the environment
     _tv_sigmoid_focal_loss = None
 
-METRIC_WEIGHT = {"no_collision": "col", "lane_keeping": "lane", "progress": "progress"}
+METRIC_WEIGHT = {
+    "no_collision": "col",
+    "lane_keeping": "lane",
+    "progress": "progress",
+    "speed_limit": "speed",
+}
 """Metric head -> its field of :class:`LossWeights` (and its key in the components)."""
 
 
@@ -36,8 +41,8 @@ class LossWeights:
 
     Parameters
     ----------
-    imi, col, lane, progress : float
-        Imitation and metric-distillation weights of pi_traj.
+    imi, col, lane, progress, speed : float
+        Imitation and metric-distillation weights of pi_traj (``speed``: the speed-limit head).
     brake, throttle, steer : float
         pi_ctrl weights.
     dp : float
@@ -52,6 +57,7 @@ class LossWeights:
     col: float = 2.0
     lane: float = 1.0
     progress: float = 1.0
+    speed: float = 1.0
     brake: float = 5.0
     throttle: float = 1.0
     steer: float = 1.0
@@ -177,16 +183,18 @@ def trajectory_loss(
     traj_xy : Tensor, shape (B, 6, 2) or (B, 6, 3)
         Expert trajectory; a third (yaw) column is ignored.
     labels : mapping of str to Tensor, or None
-        Per-anchor metric labels in [0, 1], (B, V), keyed ``no_collision``, ``lane_keeping``,
-        ``progress``; None skips distillation.
+        Per-anchor metric labels in [0, 1], (B, V), keyed by metric head; every head present
+        in ``outputs`` needs its label. None skips distillation.
     weights : LossWeights, optional
 
     Returns
     -------
     total : Tensor
-        ``imi * L_imi + col * L_col + lane * L_lane + progress * L_progress``.
+        ``imi * L_imi + col * L_col + lane * L_lane + progress * L_progress
+        + speed * L_speed`` (the metric terms of the heads present).
     components : dict of str to Tensor
-        ``imi`` and, with labels, ``col``, ``lane``, ``progress`` (unweighted, detached).
+        ``imi`` and, with labels, ``col``, ``lane``, ``progress``, ``speed`` (unweighted,
+        detached; only the heads present).
     """
     w = weights if weights is not None else LossWeights()
     logits = outputs["imitation"]
@@ -202,10 +210,11 @@ def trajectory_loss(
     total = w.imi * imi
     parts = {"imi": imi.detach()}
     if labels is not None:
-        missing = [m for m in METRIC_HEADS if m not in labels]
+        metrics = [m for m in METRIC_HEADS if m in outputs]
+        missing = [m for m in metrics if m not in labels]
         if missing:
             raise ValueError(f"trajectory_loss: labels miss {missing}")
-        for name in METRIC_HEADS:
+        for name in metrics:
             check_shape(f"labels[{name!r}]", labels[name], (b, v))
             term = nnf.binary_cross_entropy_with_logits(
                 outputs[name], labels[name].to(outputs[name].dtype)

@@ -10,7 +10,8 @@ from torch import nn
 from learned.encoder import EncodedScene, SceneEncoder, SceneEncoderConfig
 from learned.pi_ctrl import ControlDecoder, ControlDecoderConfig, check_frequency
 from learned.pi_dp import DiffusionPolicy, DiffusionPolicyConfig
-from learned.pi_traj import TrajectoryDecoder, TrajectoryDecoderConfig
+from learned.pi_traj import LEGACY_METRIC_HEADS, TrajectoryDecoder, TrajectoryDecoderConfig
+from sim.observation import EGO_FEATURES
 
 
 @dataclass(frozen=True)
@@ -46,17 +47,23 @@ class ModelConfig:
         """Inverse of :meth:`to_json`; raises ``ValueError`` on unknown or invalid keys.
 
         A missing key takes its default: a checkpoint written before the frequency setting
-        existed loads as pi_ctrl at 2 Hz and pi_dp at 10 Hz, which is how it was trained.
+        existed loads as pi_ctrl at 2 Hz and pi_dp at 10 Hz, which is how it was trained. One
+        whose pi_traj section names no metric heads has the three of
+        :data:`learned.pi_traj.LEGACY_METRIC_HEADS`, and one whose encoder section names no
+        ego features reads all of ``sim.observation.EGO_FEATURES``.
         """
         parts = {"encoder": SceneEncoderConfig, "traj": TrajectoryDecoderConfig}
         parts.update({"ctrl": ControlDecoderConfig, "dp": DiffusionPolicyConfig})
         unknown = sorted(set(data) - set(parts))
         if unknown:
             raise ValueError(f"unknown model config sections {unknown}")
+        sections = {name: dict(data.get(name, {})) for name in parts}
+        sections["traj"].setdefault("metrics", LEGACY_METRIC_HEADS)
+        sections["encoder"].setdefault("ego_features", EGO_FEATURES)
         built = {}
         for name, kind in parts.items():
             try:
-                built[name] = kind(**_tuples(data.get(name, {})))
+                built[name] = kind(**_tuples(sections[name]))
             except TypeError as exc:
                 raise ValueError(f"model config section {name!r}: {exc}") from exc
         return cls(**built)

@@ -28,8 +28,10 @@ from learned.encoder import (
 )
 from learned.schema import TRAJ_STEPS
 
-METRIC_HEADS = ("no_collision", "lane_keeping", "progress")
+METRIC_HEADS = ("no_collision", "lane_keeping", "progress", "speed_limit")
 """Metric heads, in output order; each logit is the log-odds that the anchor passes the metric."""
+LEGACY_METRIC_HEADS = METRIC_HEADS[:3]
+"""The heads of a checkpoint whose config names none (written before ``speed_limit``)."""
 OUTPUT_KEYS = ("imitation", *METRIC_HEADS)
 
 
@@ -44,6 +46,7 @@ class ScoreWeights:
     no_collision: float = 0.1
     lane_keeping: float = 0.1
     progress: float = 0.1
+    speed_limit: float = 0.1
 
     def __post_init__(self) -> None:
         for name, value in asdict(self).items():
@@ -72,6 +75,8 @@ class TrajectoryDecoderConfig:
         (x, y) divisors applied to the anchor coordinates [m] before the embedding MLP.
     score : ScoreWeights
         Default weights of :meth:`TrajectoryDecoder.score` (a dict is converted).
+    metrics : tuple of str
+        The metric heads, a subset of :data:`METRIC_HEADS` in its order.
     """
 
     d_model: int = 64
@@ -82,9 +87,17 @@ class TrajectoryDecoderConfig:
     vocab_size: int = 4096
     anchor_scale: tuple[float, float] = (30.0, 3.0)
     score: ScoreWeights = field(default_factory=ScoreWeights)
+    metrics: tuple[str, ...] = METRIC_HEADS
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "anchor_scale", tuple(self.anchor_scale))
+        object.__setattr__(self, "metrics", tuple(self.metrics))
+        order = [m for m in METRIC_HEADS if m in self.metrics]
+        if not self.metrics or list(self.metrics) != order or len(order) != len(self.metrics):
+            raise ValueError(
+                f"metrics must be a non-empty subset of {METRIC_HEADS} in that order, "
+                f"got {self.metrics}"
+            )
         if isinstance(self.score, Mapping):
             object.__setattr__(self, "score", ScoreWeights(**self.score))
         if not isinstance(self.score, ScoreWeights):
@@ -136,7 +149,8 @@ class TrajectoryDecoder(nn.Module):
             CrossAttentionBlock(d, c.heads, c.ffn_mult * d, c.dropout) for _ in range(c.layers)
         )
         self.norm = nn.LayerNorm(d)
-        self.head = nn.Linear(d, len(OUTPUT_KEYS))
+        self.output_keys = ("imitation", *c.metrics)
+        self.head = nn.Linear(d, len(self.output_keys))
 
     def anchor_embedding(self) -> Tensor:
         """Embedding of every anchor, (V, d); independent of the scene."""
@@ -157,7 +171,7 @@ class TrajectoryDecoder(nn.Module):
         Returns
         -------
         dict of str to Tensor
-            ``imitation``, ``no_collision``, ``lane_keeping``, ``progress``: logits (B, V).
+            ``imitation`` and one entry per metric head of ``cfg.metrics``: logits (B, V).
         """
         check_scene(tokens, pad_mask, ego_token, self.cfg.d_model)
         queries = self.anchor_embedding()[None] + self.ego_proj(ego_token)[:, None]
@@ -165,8 +179,8 @@ class TrajectoryDecoder(nn.Module):
         for block in self.blocks:
             k, v = block.project_kv(tokens)
             queries = block(queries, k, v, bias)
-        logits = self.head(self.norm(queries))  # (B, V, 4)
-        return {name: logits[..., i] for i, name in enumerate(OUTPUT_KEYS)}
+        logits = self.head(self.norm(queries))  # (B, V, 1 + metrics)
+        return {name: logits[..., i] for i, name in enumerate(self.output_keys)}
 
     def score(self, outputs: Mapping[str, Tensor], weights: ScoreWeights | None = None) -> Tensor:
         """Inference score of every anchor, (B, V); higher is better.
@@ -180,7 +194,7 @@ class TrajectoryDecoder(nn.Module):
         """
         w = weights if weights is not None else self.cfg.score
         total = w.imitation * nnf.log_softmax(outputs["imitation"], dim=-1)
-        for name in METRIC_HEADS:
+        for name in self.cfg.metrics:
             total = total + getattr(w, name) * nnf.logsigmoid(outputs[name])
         return total
 

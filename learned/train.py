@@ -26,6 +26,7 @@ import torch.nn.functional as nnf
 from learned.checkpoint import check_state_matches, load_checkpoint, save_checkpoint
 from learned.collect import CODE_VERSION
 from learned.dataset import LABEL_KEYS, TrainingSet, episode_split
+from learned.encoder import STATUS_EGO_FEATURES
 from learned.labels import LabelConfig
 from learned.losses import (
     LossWeights,
@@ -38,6 +39,10 @@ from learned.model import HydraModel, ModelConfig
 from learned.pi_ctrl import check_frequency
 from learned.pi_traj import ScoreWeights
 from sim.files import atomic_write
+from sim.observation import EGO_FEATURES
+
+EGO_STATUS_CHOICES = {"status": STATUS_EGO_FEATURES, "all": EGO_FEATURES}
+"""``TrainConfig.ego_status``: the ego features the encoder reads."""
 
 POSITIVE_INT_FIELDS = (
     "steps",
@@ -97,6 +102,10 @@ class TrainConfig:
     exclude_failed : bool
         Train only on the episodes in which the expert succeeded (``manifest.json``'s
         per-episode ``success``); validation keeps every held-out episode.
+    ego_status : {"status", "all"}
+        The encoder's ego features: ``"status"`` (speed, navigation, target point, speed
+        limit; :data:`learned.encoder.STATUS_EGO_FEATURES`) or ``"all"`` (also the measured
+        acceleration, yaw rate and wheel angle, as checkpoints before this option read).
     """
 
     steps: int = 5000
@@ -118,8 +127,13 @@ class TrainConfig:
     ctrl_hz: int = 2
     dp_hz: int = 10
     exclude_failed: bool = False
+    ego_status: str = "status"
 
     def __post_init__(self) -> None:
+        if self.ego_status not in EGO_STATUS_CHOICES:
+            raise ValueError(
+                f"ego_status must be one of {sorted(EGO_STATUS_CHOICES)}, got {self.ego_status!r}"
+            )
         if isinstance(self.losses, dict):
             object.__setattr__(self, "losses", LossWeights(**self.losses))
         check_frequency("ctrl_hz", self.ctrl_hz)
@@ -206,7 +220,7 @@ def _losses(
     nt = min(traj_count, batch["traj"].shape[0])
     sub = type(scene)(scene.tokens[:nt], scene.pad_mask[:nt], scene.ego[:nt])
     traj_out = model.pi_traj(*sub)
-    labels = {k: batch[k][:nt] for k in LABEL_KEYS} if LABEL_KEYS[0] in batch else None
+    labels = {k: batch[k][:nt] for k in LABEL_KEYS if k in batch} or None
     anchors = model.pi_traj.anchors
     lt, parts_t = trajectory_loss(traj_out, anchors, batch["traj"][:nt], labels, weights)
     ctrl_cfg, dp_cfg = model.pi_ctrl.cfg, model.pi_dp.cfg
@@ -322,6 +336,12 @@ def train(
 
     torch.manual_seed(cfg.seed)
     model_cfg = ModelConfig.sized(cfg.d_model, cfg.vocab_size, cfg.ctrl_hz, cfg.dp_hz)
+    model_cfg = dataclasses.replace(
+        model_cfg,
+        encoder=dataclasses.replace(
+            model_cfg.encoder, ego_features=EGO_STATUS_CHOICES[cfg.ego_status]
+        ),
+    )
     model = HydraModel(model_cfg, torch.from_numpy(anchors))
     model.encoder.normalizer.fit({k: arrays[k][train_idx] for k in arrays})
     del arrays
@@ -479,16 +499,16 @@ def calibrate_score_weights(
     """Pick pi_traj's inference-score weights on held-out episodes.
 
     The rule: with the imitation weight at the release's 0.5, every combination of
-    ``SCORE_WEIGHT_GRID`` for the three metric heads is scored by the fraction of validation
-    samples whose selected anchor passes all three metric labels (no collision, lane keeping,
-    progress: the per-anchor labels computed from the logged futures). Among the combinations
-    whose mean L2 distance to the expert's trajectory stays within ``max_l2_ratio`` of the
-    release weights' (0.1 each), the one with the highest pass rate wins, ties going to the
-    smaller L2. Without the distance bound the heaviest metric weights win and the selected
-    anchors leave the expert far behind (3.3 m mean L2 against 0.8 m on the first collection
-    it was tried on): the labels judge an anchor against the logged futures of traffic that
-    reacted to the expert, not to that anchor. The release's weights are always admissible, so
-    calibration never scores worse than them on the validation set.
+    ``SCORE_WEIGHT_GRID`` for the model's metric heads is scored by the fraction of validation
+    samples whose selected anchor passes all of their labels (no collision, lane keeping,
+    progress and speed limit: the per-anchor labels computed from the logged futures). Among the
+    combinations whose mean L2 distance to the expert's trajectory stays within
+    ``max_l2_ratio`` of the release weights' (0.1 each), the one with the highest pass rate
+    wins, ties going to the smaller L2. Without the distance bound the heaviest metric weights
+    win and the selected anchors leave the expert far behind (3.3 m mean L2 against 0.8 m on
+    the first collection it was tried on): the labels judge an anchor against the logged
+    futures of traffic that reacted to the expert, not to that anchor. The release's weights
+    are always admissible, so calibration never scores worse than them on the validation set.
 
     Returns
     -------
@@ -499,7 +519,11 @@ def calibrate_score_weights(
     import itertools
 
     model.eval()
-    outputs: dict[str, list[torch.Tensor]] = {k: [] for k in ("imitation", *LABEL_KEYS)}
+    metrics = model.pi_traj.cfg.metrics
+    missing = [m for m in metrics if m not in data.tensors]
+    if missing:
+        raise ValueError(f"calibrate_score_weights: the validation set has no labels {missing}")
+    outputs: dict[str, list[torch.Tensor]] = {k: [] for k in ("imitation", *metrics)}
     n = len(data)
     for start in range(0, n, 256):
         batch = data.batch(torch.arange(start, min(n, start + 256)))
@@ -508,33 +532,34 @@ def calibrate_score_weights(
             outputs[key].append(out[key])
     logits = {k: torch.cat(v) for k, v in outputs.items()}
     log_imitation = torch.log_softmax(logits["imitation"], dim=-1)
-    log_metric = {k: nnf.logsigmoid(logits[k]) for k in LABEL_KEYS}
+    log_metric = {k: nnf.logsigmoid(logits[k]) for k in metrics}
     passed = torch.ones_like(log_imitation)
-    for key in LABEL_KEYS:
+    for key in metrics:
         passed = passed * (data.tensors[key] > 0.5).float()
     anchors = model.pi_traj.anchors  # (V, 6, 2)
     gt = data.tensors["traj"][..., :2]  # (S, 6, 2): positions, without the heading
     rows = torch.arange(n)
 
-    def evaluate(weights: tuple[float, float, float]) -> tuple[float, float]:
+    def evaluate(weights: tuple[float, ...]) -> tuple[float, float]:
         score = 0.5 * log_imitation
-        for w, key in zip(weights, LABEL_KEYS, strict=True):
+        for w, key in zip(weights, metrics, strict=True):
             score = score + w * log_metric[key]
         chosen = score.argmax(dim=-1)
         pass_rate = float(passed[rows, chosen].mean())
         l2 = float(torch.linalg.norm(anchors[chosen] - gt, dim=-1).mean())
         return pass_rate, l2
 
-    release = evaluate((0.1, 0.1, 0.1))
-    best_weights, best = (0.1, 0.1, 0.1), release
-    for weights in itertools.product(SCORE_WEIGHT_GRID, repeat=3):
+    release_weights = (0.1,) * len(metrics)
+    release = evaluate(release_weights)
+    best_weights, best = release_weights, release
+    for weights in itertools.product(SCORE_WEIGHT_GRID, repeat=len(metrics)):
         result = evaluate(weights)
         if result[1] > max_l2_ratio * release[1] + 1e-9:
             continue
         if result[0] > best[0] + 1e-9 or (abs(result[0] - best[0]) <= 1e-9 and result[1] < best[1]):
             best_weights, best = weights, result
     model.train()
-    chosen_weights = ScoreWeights(0.5, *best_weights)
+    chosen_weights = ScoreWeights(0.5, **dict(zip(metrics, best_weights, strict=True)))
     return {
         "weights": asdict(chosen_weights),
         "pass_rate": best[0],
@@ -647,11 +672,13 @@ def _json_config(cfg: TrainConfig) -> dict:
 def _resume_config(cfg: TrainConfig) -> dict:
     """Return the recipe a saved training state must match to be resumed.
 
-    The frequencies and ``exclude_failed`` enter only when they differ from the defaults, so
-    that a training state saved before they existed (same recipe) still resumes.
+    The frequencies, ``exclude_failed`` and ``ego_status`` enter only when they differ from
+    what training did before they existed, so that a training state saved then (same recipe)
+    still resumes.
     """
     record = _json_config(cfg)
-    for name, default in (("ctrl_hz", 2), ("dp_hz", 10), ("exclude_failed", False)):
+    defaults = (("ctrl_hz", 2), ("dp_hz", 10), ("exclude_failed", False), ("ego_status", "all"))
+    for name, default in defaults:
         if record.get(name) == default:
             del record[name]
     return record

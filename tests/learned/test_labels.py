@@ -85,10 +85,11 @@ def ref_labels(anchors: np.ndarray, arr: dict, cfg: LabelConfig) -> dict[str, np
     s_count, v_count = arr["agents"].shape[0], anchors.shape[0]
     out = {
         k: np.zeros((s_count, v_count), np.float32)
-        for k in ("no_collision", "lane_keeping", "progress")
+        for k in ("no_collision", "lane_keeping", "progress", "speed_limit")
     }
     states = [ref_states(a) for a in anchors]
     for s in range(s_count):
+        out["speed_limit"][s] = ref_speed_labels(anchors, arr, s, cfg)
         segs = []
         lanes = arr["label_lanes"][s].astype(float)
         mask, width = arr["label_lane_mask"][s], arr["label_lane_width"][s].astype(float)
@@ -160,6 +161,29 @@ def ref_labels(anchors: np.ndarray, arr: dict, cfg: LabelConfig) -> dict[str, np
     return out
 
 
+def ref_speed_labels(anchors: np.ndarray, arr: dict, s: int, cfg: LabelConfig) -> np.ndarray:
+    """Speed-limit labels of sample ``s`` by loops: nearest valid lane point per waypoint."""
+    lanes, mask = arr["label_lanes"][s].astype(float), arr["label_lane_mask"][s]
+    points = [(lanes[m, q, 0], lanes[m, q, 1], lanes[m, q, 4]) for m, q in np.argwhere(mask)]
+    v0 = float(arr["ego"][s, 0])
+    flags = np.ones(anchors.shape[0], np.float32)
+    for v, anchor in enumerate(anchors.astype(float)):
+        previous = (0.0, 0.0)
+        for k, (x, y) in enumerate(anchor):
+            speed = math.dist(previous, (x, y)) / 0.5
+            previous = (x, y)
+            if not points:
+                continue
+            limit = min(points, key=lambda p, x=x, y=y: (p[0] - x) ** 2 + (p[1] - y) ** 2)[2]
+            if limit <= 0:
+                continue
+            slowing = v0 - cfg.speed_decel * (0.5 * k + 0.25)
+            allowed = max(limit * (1 + cfg.speed_tolerance), slowing)
+            if speed > allowed + 1e-4:
+                flags[v] = 0.0
+    return flags
+
+
 # ------------------------------------------------------------------ data
 
 
@@ -167,7 +191,10 @@ def empty_arrays(s: int = 1) -> dict[str, np.ndarray]:
     """Samples with no agents, no lanes and a straight route along +x."""
     route = np.zeros((s, R, 2), np.float32)
     route[..., 0] = 3.0 * np.arange(R)
+    ego = np.zeros((s, 10), np.float32)
+    ego[:, 0] = 10.0  # speed [m/s]
     return {
+        "ego": ego,
         "agents": np.zeros((s, K, 9), np.float32),
         "agent_mask": np.zeros((s, K), bool),
         "agent_future": np.zeros((s, K, 30, 3), np.float32),
@@ -262,6 +289,14 @@ def random_arrays(rng: np.random.Generator, s: int) -> dict[str, np.ndarray]:
     return arr
 
 
+def random_speeds(rng: np.random.Generator, arr: dict) -> dict[str, np.ndarray]:
+    """Give every lane of ``arr`` a random limit (0: none) and the ego a random speed."""
+    s, m = arr["label_lanes"].shape[:2]
+    arr["label_lanes"][..., 4] = rng.choice([0.0, 6.0, 10.0, 30.0], (s, m))[..., None]
+    arr["ego"][:, 0] = rng.uniform(0.0, 14.0, s)
+    return arr
+
+
 # ------------------------------------------------------------------ against the reference
 
 
@@ -269,7 +304,7 @@ def random_arrays(rng: np.random.Generator, s: int) -> dict[str, np.ndarray]:
 def test_random_cases_match_the_reference(seed: int) -> None:
     rng = np.random.default_rng(seed)
     anchors = random_anchors(rng, 20)
-    arr = random_arrays(rng, 4)
+    arr = random_speeds(np.random.default_rng(100 + seed), random_arrays(rng, 4))
     cfg = LabelConfig(collision_margin=0.1 * seed)
     got = metric_labels(anchors, arr, cfg, chunk=3)
     want = ref_labels(anchors, arr, cfg)
@@ -277,14 +312,14 @@ def test_random_cases_match_the_reference(seed: int) -> None:
         assert got[key].dtype == np.float32 and got[key].shape == (4, 20)
         np.testing.assert_array_equal(got[key], want[key], err_msg=key)
     # the cases are not degenerate
-    for key in ("no_collision", "lane_keeping"):
+    for key in ("no_collision", "lane_keeping", "speed_limit"):
         assert 0.1 <= got[key].mean() <= 0.9, key
 
 
 def test_dense_vocabulary_matches_the_reference_lane_keeping() -> None:
     rng = np.random.default_rng(7)
     anchors = random_anchors(rng, 120)
-    arr = random_arrays(rng, 2)
+    arr = random_speeds(np.random.default_rng(107), random_arrays(rng, 2))
     arr["agent_mask"][:] = False
     got = metric_labels(anchors, arr)
     want = ref_labels(anchors, arr, LabelConfig())
@@ -454,6 +489,60 @@ def test_progress_measured_along_the_route_from_the_origin() -> None:
     np.testing.assert_array_equal(got, [[1, 0, 0]])  # 20 m best, 16 < 17
 
 
+# ------------------------------------------------------------------ speed limit
+
+
+def _zone_arrays(v0: float) -> dict[str, np.ndarray]:
+    """One lane along +x: 25 m/s up to x = 20 m, 15 m/s beyond (a zone ahead)."""
+    arr = empty_arrays(1)
+    set_lane(arr, 0, 0, straight_lane(spacing=5.0))
+    xs = arr["label_lanes"][0, 0, :, 0]
+    arr["label_lanes"][0, 0, :, 4] = np.where(xs < 20.0, 25.0, 15.0)
+    arr["ego"][0, 0] = v0
+    return arr
+
+
+def _speed(anchors: np.ndarray, arr: dict, **cfg) -> np.ndarray:
+    return metric_labels(anchors, arr, LabelConfig(**cfg))["speed_limit"][0]
+
+
+def test_speed_limit_applies_where_a_segment_ends() -> None:
+    arr = _zone_arrays(v0=14.0)
+    # 14 m/s is legal everywhere, 20 m/s only before the zone: 20 m/s for 3 s ends at 60 m
+    anchors = np.stack([line_anchor(3 * 14.0), line_anchor(3 * 20.0), line_anchor(3 * 15.7)])
+    np.testing.assert_array_equal(_speed(anchors, arr), [1.0, 0.0, 1.0])  # 15.7 <= 15 * 1.05
+    np.testing.assert_array_equal(_speed(anchors, arr, speed_tolerance=0.0), [1.0, 0.0, 0.0])
+    # 20 m/s on a segment that ends before the zone (x = 10) passes, into it (x = 21) fails
+    short = np.zeros((2, 6, 2), np.float32)
+    short[0, :, 0] = 10.0
+    short[1, :, 0] = [10.0, 21.0, 21.0, 21.0, 21.0, 21.0]
+    np.testing.assert_array_equal(_speed(short, arr), [1.0, 0.0])
+
+
+def test_an_anchor_slowing_hard_enough_from_above_the_limit_passes() -> None:
+    t_end = 0.5 * np.arange(1, 7)
+
+    def braking(v0: float, decel: float) -> np.ndarray:
+        speed = np.maximum(v0 - decel * np.concatenate([[0.0], t_end]), 10.0)
+        x = np.concatenate([[0.0], np.cumsum(0.5 * 0.5 * (speed[1:] + speed[:-1]))])
+        return np.stack([x[1:], np.zeros(6)], -1).astype(np.float32)[None]
+
+    arr = _zone_arrays(v0=24.0)
+    assert _speed(braking(24.0, 4.0), arr)[0] == 1.0  # harder than speed_decel = 3
+    assert _speed(braking(24.0, 1.0), arr)[0] == 0.0  # too gentle: still fast inside the zone
+    assert _speed(braking(24.0, 1.0), arr, speed_decel=0.5)[0] == 1.0
+
+
+def test_lanes_without_a_limit_and_samples_without_lanes_pass() -> None:
+    arr = _zone_arrays(v0=30.0)
+    arr["label_lanes"][0, 0, :, 4] = 0.0  # no posted limit
+    fast = line_anchor(3 * 40.0)[None]
+    assert _speed(fast, arr)[0] == 1.0
+    assert _speed(fast, empty_arrays(1))[0] == 1.0
+    arr = _zone_arrays(v0=30.0)
+    assert _speed(fast, arr)[0] == 0.0
+
+
 # ------------------------------------------------------------------ validation
 
 
@@ -490,6 +579,8 @@ def test_errors_name_the_field() -> None:
         ("max_heading_error", 4.0),
         ("progress_ratio", 1.5),
         ("min_progress", -1.0),
+        ("speed_tolerance", -0.1),
+        ("speed_decel", 0.0),
     ],
 )
 def test_config_is_validated(field: str, value: float) -> None:

@@ -79,7 +79,14 @@ def test_trajectory_loss_terms():
     bce = -(lab * torch.log(p) + (1 - lab) * torch.log(1 - p)).mean()
     torch.testing.assert_close(parts["col"], bce)
     expected = w.imi * imi + w.col * parts["col"] + w.lane * parts["lane"]
-    torch.testing.assert_close(total, expected + w.progress * parts["progress"])
+    expected = expected + w.progress * parts["progress"] + w.speed * parts["speed"]
+    torch.testing.assert_close(total, expected)
+    # a decoder with the legacy heads only needs (and uses) their labels
+    legacy = {k: outputs[k] for k in ("imitation", *METRIC_HEADS[:3])}
+    legacy_labels = {k: labels[k] for k in METRIC_HEADS[:3]}
+    total3, parts3 = trajectory_loss(legacy, anchors, traj, legacy_labels, w)
+    assert "speed" not in parts3
+    torch.testing.assert_close(total3, expected - w.speed * parts["speed"])
     # without labels only the imitation term
     total2, parts2 = trajectory_loss(outputs, anchors, traj, None, w)
     assert set(parts2) == {"imi"}

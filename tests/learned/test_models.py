@@ -10,10 +10,12 @@ import pytest
 import torch
 
 from learned.encoder import SceneEncoder, SceneEncoderConfig, attend, attention_bias
+from learned.model import ModelConfig
 from learned.normalizer import FeatureNormalizer, NormalizerConfig
 from learned.pi_ctrl import ControlDecoder, ControlDecoderConfig
 from learned.pi_dp import DiffusionPolicy, DiffusionPolicyConfig, decode_actions, encode_actions
 from learned.pi_traj import (
+    LEGACY_METRIC_HEADS,
     METRIC_HEADS,
     OUTPUT_KEYS,
     ScoreWeights,
@@ -288,11 +290,42 @@ def test_traj_score_formula_and_weights():
     for name in METRIC_HEADS:
         expected = expected + 0.1 * torch.log(torch.sigmoid(out[name]))
     torch.testing.assert_close(traj.score(out), expected)
-    only_imi = ScoreWeights(imitation=1.0, no_collision=0.0, lane_keeping=0.0, progress=0.0)
+    only_imi = ScoreWeights(
+        imitation=1.0, no_collision=0.0, lane_keeping=0.0, progress=0.0, speed_limit=0.0
+    )
     index, _ = traj.select(out, only_imi)
     torch.testing.assert_close(index, out["imitation"].argmax(-1))
     with pytest.raises(ValueError, match="progress"):
         ScoreWeights(progress=-1.0)
+
+
+def test_traj_metric_heads_follow_the_config():
+    legacy_cfg = TrajectoryDecoderConfig(
+        d_model=D, heads=2, vocab_size=8, metrics=LEGACY_METRIC_HEADS
+    )
+    legacy = TrajectoryDecoder(legacy_cfg, torch.randn(8, 6, 2))
+    tokens, pad, ego = random_scene()
+    with torch.no_grad():
+        out = legacy(tokens, pad, ego)
+    assert set(out) == {"imitation", *LEGACY_METRIC_HEADS}
+    assert legacy.head.out_features == 1 + len(LEGACY_METRIC_HEADS)
+    # the score uses the heads the decoder has; a weight of a missing head is ignored
+    expected = 0.5 * torch.log_softmax(out["imitation"], -1)
+    for name in LEGACY_METRIC_HEADS:
+        expected = expected + 0.1 * torch.log(torch.sigmoid(out[name]))
+    torch.testing.assert_close(legacy.score(out, ScoreWeights(speed_limit=5.0)), expected)
+    for bad in ((), ("progress", "no_collision"), ("no_collision", "speed"), ("progress",) * 2):
+        with pytest.raises(ValueError, match="metrics"):
+            TrajectoryDecoderConfig(metrics=bad)
+
+
+def test_model_config_without_metric_heads_is_a_legacy_checkpoint():
+    new = ModelConfig.sized(16, 8)
+    assert new.traj.metrics == METRIC_HEADS
+    data = json.loads(json.dumps(new.to_json()))
+    assert ModelConfig.from_json(data) == new
+    data["traj"].pop("metrics")
+    assert ModelConfig.from_json(data).traj.metrics == LEGACY_METRIC_HEADS
 
 
 def test_traj_rebuilt_from_config_and_state_dict():
