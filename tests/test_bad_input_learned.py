@@ -74,6 +74,13 @@ def test_train_config_traj_batch_may_not_exceed_the_batch(batch):
         TrainConfig(batch_size=batch, traj_batch_size=batch + 1)
 
 
+@SETTINGS
+@given(st.one_of(st.text(max_size=8).filter(lambda t: t not in ("status", "all")), st.none()))
+def test_train_config_ego_status_is_a_choice(value):
+    with pytest.raises(ValueError, match="ego_status"):
+        TrainConfig(ego_status=value)
+
+
 # ----------------------------------------------------------------------------- collection
 @SETTINGS
 @given(st.one_of(st.integers(-1000, -1), st.floats(0.5, 9.5), st.just("7"), st.just(True)))

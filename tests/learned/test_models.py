@@ -9,7 +9,13 @@ import numpy as np
 import pytest
 import torch
 
-from learned.encoder import SceneEncoder, SceneEncoderConfig, attend, attention_bias
+from learned.encoder import (
+    STATUS_EGO_FEATURES,
+    SceneEncoder,
+    SceneEncoderConfig,
+    attend,
+    attention_bias,
+)
 from learned.model import ModelConfig
 from learned.normalizer import FeatureNormalizer, NormalizerConfig
 from learned.pi_ctrl import ControlDecoder, ControlDecoderConfig
@@ -319,13 +325,36 @@ def test_traj_metric_heads_follow_the_config():
             TrajectoryDecoderConfig(metrics=bad)
 
 
+def test_encoder_reads_only_its_ego_features():
+    enc = tiny_encoder()
+    assert enc.cfg.ego_features == STATUS_EGO_FEATURES
+    assert "accel" not in STATUS_EGO_FEATURES and "speed" in STATUS_EGO_FEATURES
+    batch = make_batch(2)
+    changed = dict(batch, ego=batch["ego"].clone())
+    for name in ("accel", "yaw_rate", "wheel_angle"):
+        changed["ego"][:, EGO_FEATURES.index(name)] += 5.0
+    with torch.no_grad():
+        torch.testing.assert_close(enc(batch).tokens, enc(changed).tokens)
+        full_cfg = SceneEncoderConfig(
+            d_model=D, heads=2, layers=1, lane_hidden=8, ego_features=EGO_FEATURES
+        )
+        full = SceneEncoder(full_cfg).eval()
+        assert not torch.allclose(full(batch).tokens, full(changed).tokens)
+    for bad in ((), ("accel", "speed"), ("speed", "odometer")):
+        with pytest.raises(ValueError, match="ego_features"):
+            SceneEncoderConfig(ego_features=bad)
+
+
 def test_model_config_without_metric_heads_is_a_legacy_checkpoint():
     new = ModelConfig.sized(16, 8)
     assert new.traj.metrics == METRIC_HEADS
     data = json.loads(json.dumps(new.to_json()))
     assert ModelConfig.from_json(data) == new
     data["traj"].pop("metrics")
-    assert ModelConfig.from_json(data).traj.metrics == LEGACY_METRIC_HEADS
+    data["encoder"].pop("ego_features")
+    old = ModelConfig.from_json(data)
+    assert old.traj.metrics == LEGACY_METRIC_HEADS
+    assert old.encoder.ego_features == EGO_FEATURES
 
 
 def test_traj_rebuilt_from_config_and_state_dict():
