@@ -694,7 +694,7 @@ def _log_writer(path: Path, fresh: bool):
         exists = path.exists()
         if not columns:
             columns = [
-                "step", "split", "lr", "total", "imi", "col", "lane", "progress",
+                "step", "split", "lr", "total", "imi", "col", "lane", "progress", "speed",
                 "brake", "throttle", "steer", "dp",
             ]  # fmt: skip
         with open(path, "a", newline="") as handle:
