@@ -256,6 +256,10 @@ class HydraNeXtPolicy(ProposalSampling, ModelPolicy):
     brake_threshold : float, optional
         pi_ctrl's brake probability threshold in (0, 1) (the checkpoint's calibrated one
         otherwise); the named policy takes it from :mod:`planner.tuning`.
+    trajectory_tracker : {"pid", "lqr", "mpc-osqp"}
+        What turns T into its candidate control: the paper's TCP waypoint PID, or a tracker
+        from :mod:`controllers` fed T as a world-frame reference (an extension; the candidate
+        keeps the key ``"pid"`` in the refinement).
 
     Attributes
     ----------
@@ -280,8 +284,14 @@ class HydraNeXtPolicy(ProposalSampling, ModelPolicy):
         model: HydraModel | None = None,
         proposal_source: str = "dp",
         brake_threshold: float | None = None,
+        trajectory_tracker: str = "pid",
     ) -> None:
         super().__init__(checkpoint, model)
+        if trajectory_tracker not in TRAJECTORY_TRACKERS:
+            raise ValueError(
+                f"trajectory_tracker must be one of {TRAJECTORY_TRACKERS}, "
+                f"got {trajectory_tracker!r}"
+            )
         if proposal_source not in ("dp", "ctrl"):
             raise ValueError(f"proposal_source must be 'dp' or 'ctrl', got {proposal_source!r}")
         self.brake_threshold = brake_threshold
@@ -298,11 +308,15 @@ class HydraNeXtPolicy(ProposalSampling, ModelPolicy):
         self.refinement = refinement
         self._setup_sampler(num_proposals, sampler, inference_steps)
         self.pid = PIDTracker()
+        self.trajectory_tracker = trajectory_tracker
+        self._tracker = None if trajectory_tracker == "pid" else make_tracker(trajectory_tracker)
         self.last: StepRecord | None = None
 
     def reset(self, context: EpisodeContext) -> None:
-        """Clear the PID windows and seed the sampler from the episode seed."""
+        """Clear the PID windows (and the T tracker) and seed the sampler from the episode seed."""
         self.pid.reset()
+        if self._tracker is not None:
+            self._tracker.reset()
         self._seed(context.seed)
         self.last = None
 
@@ -378,8 +392,8 @@ class HydraNeXtPolicy(ProposalSampling, ModelPolicy):
         pid = None
         if traj is not None:
             pid = self._branch(
-                "PID(T)",
-                lambda: self.pid.control_from_waypoints(traj, speed),
+                "PID(T)" if self._tracker is None else f"{self.trajectory_tracker}(T)",
+                lambda: self._track_t(traj, observation, speed),
                 fallbacks,
                 timings,
                 "pid",
@@ -429,6 +443,18 @@ class HydraNeXtPolicy(ProposalSampling, ModelPolicy):
             fallbacks.append("safe brake")
         return self._finish(record, info)
 
+    def _track_t(self, traj: np.ndarray, observation: Observation, speed: float) -> Control:
+        """T's candidate control: PID(T), or the configured tracker's first control."""
+        if self._tracker is None:
+            return self.pid.control_from_waypoints(traj, speed)
+        state = np.asarray(observation.ego_state, dtype=float)
+        control, info = track_reference(
+            self._tracker, state, trajectory_reference(traj, state), self.trajectory_tracker
+        )
+        if "fallback" in info:
+            raise RuntimeError(info["fallback"])
+        return control
+
     def _finish(self, record: StepRecord, info: dict) -> PolicyOutput:
         if record.fallbacks:
             info["fallback"] = "; ".join(record.fallbacks)
@@ -468,6 +494,8 @@ class DiffusionTrajectoryPolicy(HydraNeXtPolicy):
 
 
 TRACKER_POLICY_NAMES = {"lqr": "traj+lqr", "mpc-osqp": "traj+mpc"}
+TRAJECTORY_TRACKERS = ("pid", "lqr", "mpc-osqp")
+"""What :class:`HydraNeXtPolicy` may turn T into its candidate control with."""
 
 
 def track_reference(

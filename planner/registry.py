@@ -128,11 +128,13 @@ VARIANT_KEYS: dict[str, Callable[[str], object]] = {
     "proposals": _one_of("dp", "ctrl"),
     "brake": _probability,
     "ckpt": _checkpoint_dir,
+    "tracker": _one_of("pid", "lqr", "mpc"),
 }
 """Settings a ``hydranext@key=value,...`` variant may change (ablations): brake votes, number of
 proposals, diffusion sampler and its steps, matching distance, where proposals come from
 (``dp``: the diffusion policy, ``ctrl``: the control decoder's top-N tuples), pi_ctrl's brake
-probability threshold, and the checkpoint directory (``ckpt=checkpoints/freq-2-2``: relative to
+probability threshold, what tracks T for its candidate (``tracker=pid``, the paper's; ``lqr``
+or ``mpc``: the OSQP MPC), and the checkpoint directory (``ckpt=checkpoints/freq-2-2``: relative to
 the working directory, without commas; its weights' SHA-256 is the variant's
 :func:`policy_version`, so cached episodes of another checkpoint are recomputed). ``tau`` and
 ``brake`` default to the tuning file (:mod:`planner.tuning`), ``ckpt`` to
@@ -179,6 +181,9 @@ def parse_policy_name(name: str) -> tuple[str, dict]:
     return base, settings
 
 
+_TRACKER_NAMES = {"pid": "pid", "lqr": "lqr", "mpc": "mpc-osqp"}
+
+
 def _variant(settings: dict) -> Policy:
     """Build ``hydranext`` with the tuning file's tau and brake threshold, ``settings`` first."""
     from planner.hydranext import HydraNeXtPolicy
@@ -204,6 +209,7 @@ def _variant(settings: dict) -> Policy:
         inference_steps=settings.get("steps"),
         proposal_source=settings.get("proposals", "dp"),
         brake_threshold=settings.get("brake", tuning.brake_threshold),
+        trajectory_tracker=_TRACKER_NAMES[settings.get("tracker", "pid")],
     )
 
 

@@ -19,6 +19,31 @@ def test_variant_settings_reach_the_planner(monkeypatch):
     assert policy.dp_config.num_proposals == 5
     assert (policy.dp_config.sampler, policy.dp_config.inference_steps) == ("ddpm", 7)
     assert policy.proposal_source == "ctrl"
+    assert policy.trajectory_tracker == "pid"
+    assert make_policy("hydranext@tracker=mpc").trajectory_tracker == "mpc-osqp"
+    assert make_policy("hydranext@tracker=lqr").trajectory_tracker == "lqr"
+
+
+def test_the_t_candidate_can_be_tracked_by_mpc(monkeypatch):
+    """With tracker=mpc, T's candidate is the OSQP MPC's first control, not PID(T)."""
+    from sim.runner import run_episode
+
+    monkeypatch.delenv("HYDRANEXT_CHECKPOINT", raising=False)
+    policy = make_policy("hydranext@tracker=mpc")
+    seen = []
+    original = policy._track_t
+
+    def spy(traj, observation, speed):
+        control = original(traj, observation, speed)
+        seen.append((control, policy.pid.control_from_waypoints(traj, speed)))
+        return control
+
+    monkeypatch.setattr(policy, "_track_t", spy)
+    result = run_episode(policy, "hydranext/merge-onramp-v0", 100000)
+    assert len(seen) == result.metrics.steps >= 10
+    assert policy.last.pid_control is not None
+    assert any(abs(a.steer - b.steer) > 1e-3 or a.throttle != b.throttle for a, b in seen)
+    assert isinstance(policy.last.pid_control, type(seen[0][0]))
 
 
 def test_learned_policies_are_versioned_by_the_checkpoint(monkeypatch):
@@ -40,6 +65,7 @@ def test_learned_policies_are_versioned_by_the_checkpoint(monkeypatch):
         ("hydranext@matching=x", r"'matching'.*'x'"),
         ("hydranext@proposals=x", r"'proposals'.*'x' \(must be one of dp, ctrl\)"),
         ("hydranext@brake=1.5", r"'brake'.*'1.5'"),
+        ("hydranext@tracker=stanley", r"'tracker'.*'stanley' \(must be one of pid, lqr, mpc\)"),
         ("hydranext@tau=1,tau=2", "given twice"),
         ("hydranext@", "empty variant"),
         ("hydranext@n", "bad variant setting"),
