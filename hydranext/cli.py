@@ -214,6 +214,7 @@ def _train(args: argparse.Namespace) -> int:
             dp_hz=args.dp_hz,
             exclude_failed=args.exclude_failed,
             ego_status=args.ego_status,
+            metrics=tuple(m.strip() for m in args.metrics.split(",") if m.strip()),
             log_every=min(25, args.steps),
             eval_every=min(250, args.steps),
             checkpoint_every=min(250, args.steps),
@@ -545,6 +546,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--exclude-failed",
         action="store_true",
         help="train only on episodes the expert completed (validation keeps all)",
+    )
+    tr.add_argument(
+        "--metrics",
+        default="no_collision,lane_keeping,progress,speed_limit",
+        help="pi_traj's metric heads, comma-separated, in this order (%(default)s)",
     )
     tr.add_argument(
         "--ego-status",

@@ -37,7 +37,12 @@ from learned.losses import (
 )
 from learned.model import HydraModel, ModelConfig
 from learned.pi_ctrl import check_frequency
-from learned.pi_traj import ScoreWeights
+from learned.pi_traj import (
+    LEGACY_METRIC_HEADS,
+    METRIC_HEADS,
+    ScoreWeights,
+    TrajectoryDecoderConfig,
+)
 from sim.files import atomic_write
 from sim.observation import EGO_FEATURES
 
@@ -106,6 +111,9 @@ class TrainConfig:
         The encoder's ego features: ``"status"`` (speed, navigation, target point, speed
         limit; :data:`learned.encoder.STATUS_EGO_FEATURES`) or ``"all"`` (also the measured
         acceleration, yaw rate and wheel angle, as checkpoints before this option read).
+    metrics : tuple of str
+        pi_traj's metric heads, a subset of :data:`learned.pi_traj.METRIC_HEADS` in its order
+        (all four by default; the first three are the checkpoints before ``speed_limit``).
     """
 
     steps: int = 5000
@@ -128,8 +136,11 @@ class TrainConfig:
     dp_hz: int = 10
     exclude_failed: bool = False
     ego_status: str = "status"
+    metrics: tuple[str, ...] = METRIC_HEADS
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "metrics", tuple(self.metrics))
+        TrajectoryDecoderConfig(metrics=self.metrics)  # validates, naming the field
         if self.ego_status not in EGO_STATUS_CHOICES:
             raise ValueError(
                 f"ego_status must be one of {sorted(EGO_STATUS_CHOICES)}, got {self.ego_status!r}"
@@ -341,6 +352,7 @@ def train(
         encoder=dataclasses.replace(
             model_cfg.encoder, ego_features=EGO_STATUS_CHOICES[cfg.ego_status]
         ),
+        traj=dataclasses.replace(model_cfg.traj, metrics=cfg.metrics),
     )
     model = HydraModel(model_cfg, torch.from_numpy(anchors))
     model.encoder.normalizer.fit({k: arrays[k][train_idx] for k in arrays})
@@ -672,12 +684,18 @@ def _json_config(cfg: TrainConfig) -> dict:
 def _resume_config(cfg: TrainConfig) -> dict:
     """Return the recipe a saved training state must match to be resumed.
 
-    The frequencies, ``exclude_failed`` and ``ego_status`` enter only when they differ from
-    what training did before they existed, so that a training state saved then (same recipe)
-    still resumes.
+    The frequencies, ``exclude_failed``, ``ego_status`` and ``metrics`` enter only when they
+    differ from what training did before they existed, so that a training state saved then
+    (same recipe) still resumes.
     """
     record = _json_config(cfg)
-    defaults = (("ctrl_hz", 2), ("dp_hz", 10), ("exclude_failed", False), ("ego_status", "all"))
+    defaults = (
+        ("ctrl_hz", 2),
+        ("dp_hz", 10),
+        ("exclude_failed", False),
+        ("ego_status", "all"),
+        ("metrics", list(LEGACY_METRIC_HEADS)),
+    )
     for name, default in defaults:
         if record.get(name) == default:
             del record[name]

@@ -81,6 +81,27 @@ def test_train_config_ego_status_is_a_choice(value):
         TrainConfig(ego_status=value)
 
 
+@SETTINGS
+@given(
+    st.one_of(
+        st.just(()),
+        st.permutations(["no_collision", "lane_keeping"]).filter(lambda m: m[0] != "no_collision"),
+        st.lists(st.sampled_from(["speed", "ttc", "comfort"]), min_size=1, max_size=3),
+    )
+)
+def test_train_config_metrics_are_known_heads_in_order(metrics):
+    with pytest.raises(ValueError, match="metrics"):
+        TrainConfig(metrics=tuple(metrics))
+
+
+def test_train_config_takes_the_legacy_heads():
+    assert TrainConfig(metrics=["no_collision", "lane_keeping", "progress"]).metrics == (
+        "no_collision",
+        "lane_keeping",
+        "progress",
+    )
+
+
 # ----------------------------------------------------------------------------- collection
 @SETTINGS
 @given(st.one_of(st.integers(-1000, -1), st.floats(0.5, 9.5), st.just("7"), st.just(True)))
