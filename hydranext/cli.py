@@ -251,6 +251,31 @@ def _openloop(args: argparse.Namespace) -> int:
     return 0
 
 
+def _heads(args: argparse.Namespace) -> int:
+    _pin_threads()
+    import json
+
+    from learned.head_trace import format_trace, head_trace, trace_json
+    from sim.scenarios.registry import resolve_scenarios
+
+    try:
+        if args.every < 1:
+            raise ValueError(f"--every must be at least 1, got {args.every}")
+        scenarios = resolve_scenarios(args.scenario)
+        if len(scenarios) != 1:
+            raise ValueError(f"--scenario must name one scenario, got {args.scenario!r}")
+        steps = head_trace(args.policy, scenarios[0], args.seed)
+    except ValueError as exc:
+        print(f"hydranext heads: {exc}", file=sys.stderr)
+        return 2
+    print(format_trace(steps, args.every))
+    if args.json:
+        from sim.files import atomic_write_text
+
+        atomic_write_text(Path(args.json), json.dumps(trace_json(steps), indent=2) + "\n")
+    return 0
+
+
 DEMO_POLICIES = "expert,traj+pid,ctrl,dp-rand,hydranext"
 
 
@@ -574,6 +599,17 @@ def build_parser() -> argparse.ArgumentParser:
         help="pi_dp rate: 10 (10 steps, 1 s) or 2 (4 steps, 2 s) (%(default)s)",
     )
     tr.set_defaults(func=_train)
+
+    hd = sub.add_parser(
+        "heads",
+        help="trace pi_traj along one episode: the imitation head's anchor against the selected",
+    )
+    hd.add_argument("--policy", default="traj+pid", help="a learned policy (%(default)s)")
+    hd.add_argument("--scenario", required=True, help="one scenario id (namespace optional)")
+    hd.add_argument("--seed", type=int, default=100000, help="episode seed (%(default)s)")
+    hd.add_argument("--every", type=int, default=1, help="print every k-th step (%(default)s)")
+    hd.add_argument("--json", metavar="PATH", help="also write the whole trace here")
+    hd.set_defaults(func=_heads)
 
     ol = sub.add_parser("openloop", help="open-loop report of a checkpoint on held-out samples")
     ol.add_argument("--checkpoint", default=None, help="checkpoint directory (default: shipped)")
