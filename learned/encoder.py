@@ -40,6 +40,17 @@ def check_positive_int(name: str, value: object) -> None:
         raise ValueError(f"{name} must be a positive integer, got {value!r}")
 
 
+def check_ordered_subset(name: str, values: tuple, universe: tuple) -> None:
+    """Check that ``values`` is a non-empty subset of ``universe``, in its order, no repeats.
+
+    Raises ``ValueError`` naming ``name`` otherwise.
+    """
+    if not values or list(values) != [u for u in universe if u in values]:
+        raise ValueError(
+            f"{name} must be a non-empty subset of {universe} in that order, got {values}"
+        )
+
+
 def check_dropout(value: object) -> None:
     """Raise ValueError unless ``value`` is a probability in [0, 1)."""
     if not (isinstance(value, int | float) and 0.0 <= value < 1.0):
@@ -310,12 +321,7 @@ class SceneEncoderConfig:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "ego_features", tuple(self.ego_features))
-        order = [f for f in EGO_FEATURES if f in self.ego_features]
-        if not self.ego_features or order != list(self.ego_features):
-            raise ValueError(
-                f"ego_features must be a non-empty subset of {EGO_FEATURES} in that order, "
-                f"got {self.ego_features}"
-            )
+        check_ordered_subset("ego_features", self.ego_features, EGO_FEATURES)
         if isinstance(self.normalizer, Mapping):
             object.__setattr__(self, "normalizer", NormalizerConfig(**self.normalizer))
         if not isinstance(self.normalizer, NormalizerConfig):

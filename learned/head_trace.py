@@ -15,7 +15,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
-from learned.schema import TRAJ_DT
+from learned.speed_labels import anchor_segment_speeds
 
 
 @dataclass
@@ -32,11 +32,6 @@ class HeadStep:
     selected_speed_1s: float
     selected_speed_3s: float
     selected_pass: dict[str, float]
-
-
-def _segment_speeds(anchor: np.ndarray) -> np.ndarray:
-    knots = np.vstack([np.zeros((1, 2)), anchor])
-    return np.linalg.norm(np.diff(knots, axis=0), axis=1) / TRAJ_DT
 
 
 def head_trace(policy_name: str, scenario_id: str, seed: int) -> list[HeadStep]:
@@ -70,7 +65,7 @@ def head_trace(policy_name: str, scenario_id: str, seed: int) -> list[HeadStep]:
     if model is None:
         raise ValueError(f"policy {policy_name!r} has no learned model to trace")
     decoder = model.pi_traj
-    anchors = decoder.anchors.numpy().astype(float)
+    speeds = anchor_segment_speeds(decoder.anchors.numpy().astype(float))  # (V, 6)
     steps: list[HeadStep] = []
     act = policy.act
 
@@ -84,7 +79,7 @@ def head_trace(policy_name: str, scenario_id: str, seed: int) -> list[HeadStep]:
                 name: float(torch.sigmoid(outputs[name][0, selected]))
                 for name in decoder.cfg.metrics
             }
-        imi, sel = _segment_speeds(anchors[imitation]), _segment_speeds(anchors[selected])
+        imi, sel = speeds[imitation], speeds[selected]
         steps.append(
             HeadStep(
                 float(observation.time),

@@ -21,6 +21,7 @@ from learned.encoder import (
     attention_bias,
     check_dropout,
     check_heads,
+    check_ordered_subset,
     check_positive_int,
     check_scene,
     check_shape,
@@ -92,12 +93,7 @@ class TrajectoryDecoderConfig:
     def __post_init__(self) -> None:
         object.__setattr__(self, "anchor_scale", tuple(self.anchor_scale))
         object.__setattr__(self, "metrics", tuple(self.metrics))
-        order = [m for m in METRIC_HEADS if m in self.metrics]
-        if not self.metrics or list(self.metrics) != order or len(order) != len(self.metrics):
-            raise ValueError(
-                f"metrics must be a non-empty subset of {METRIC_HEADS} in that order, "
-                f"got {self.metrics}"
-            )
+        check_ordered_subset("metrics", self.metrics, METRIC_HEADS)
         if isinstance(self.score, Mapping):
             object.__setattr__(self, "score", ScoreWeights(**self.score))
         if not isinstance(self.score, ScoreWeights):
