@@ -37,10 +37,17 @@ lane_keeping
 progress
     The final waypoint of each anchor is projected onto the ``label_route`` polyline: ``s`` is
     the arc length of its nearest point on the route's segments (the first one on an exact
-    tie), and progress is ``s - s(origin)``. ``best`` is the largest progress over the anchors
-    of the sample with no_collision = 1 and lane_keeping = 1, over all anchors if none
-    qualifies. An anchor gets 1 if its progress is at least ``progress_ratio * best``, and every
-    anchor gets 1 where ``best < min_progress`` (no anchor can make progress).
+    tie), and progress is ``s - s(origin)``. An anchor gets 1 if its progress is at least
+    ``progress_ratio * reference``, and every anchor gets 1 where ``reference < min_progress``.
+    The reference is set by ``progress_reference``:
+
+    - ``"expert"`` (default, the paper's: "normalize the ego distance by the expert's"): the
+      progress of the expert's own position at 3.0 s (the sample's ``traj``). Where the expert
+      waits, every anchor passes.
+    - ``"best"`` (NAVSIM's): the largest progress over the anchors of the sample with
+      no_collision = 1 and lane_keeping = 1, over all anchors if none qualifies. At a give-way
+      line this fails every waiting anchor whenever some anchor that goes is clear of the
+      traffic for 3 s, however close the traffic is to the conflict after that.
 speed_limit
     0 if a segment of the anchor is faster than the posted limit where it ends (the nearest
     label-lane point's ``speed_limit``) by more than ``speed_tolerance``, unless the anchor is
@@ -86,6 +93,7 @@ LABEL_KEYS = ("no_collision", "lane_keeping", "progress", "speed_limit")
 """The keys of :func:`metric_labels`' result."""
 LABEL_INPUTS = (
     "ego",
+    "traj",
     "agents",
     "agent_mask",
     "agent_future",
@@ -96,6 +104,8 @@ LABEL_INPUTS = (
     "label_route",
 )
 """The sample fields :func:`metric_labels` reads."""
+PROGRESS_REFERENCES = ("expert", "best")
+"""What the progress label measures against (:class:`LabelConfig`)."""
 TIE_TOLERANCE = 1e-3
 """Segments this close [m] to the nearest distance count as nearest too (lane keeping)."""
 
@@ -124,9 +134,12 @@ class LabelConfig:
     max_heading_error : float
         Largest heading difference to the nearest lane segment [rad], in (0, pi].
     progress_ratio : float
-        Fraction of the best progress an anchor must reach, in [0, 1].
+        Fraction of the reference progress an anchor must reach, in [0, 1].
     min_progress : float
-        Below this best progress [m] every anchor counts as progressing.
+        Below this reference progress [m] every anchor counts as progressing.
+    progress_reference : {"expert", "best"}
+        What progress is measured against: the expert's (the paper's) or the best safe
+        anchor's (NAVSIM's).
     speed_tolerance : float
         Relative margin above a speed limit that still passes (the infraction monitor allows
         0.1 for 1 s; the label is stricter so that a passing anchor stays clear of it).
@@ -143,9 +156,17 @@ class LabelConfig:
     min_progress: float = 1.0
     speed_tolerance: float = 0.05
     speed_decel: float = 3.0
+    progress_reference: str = "expert"
 
     def __post_init__(self) -> None:
+        if self.progress_reference not in PROGRESS_REFERENCES:
+            raise ValueError(
+                f"progress_reference must be one of {PROGRESS_REFERENCES}, "
+                f"got {self.progress_reference!r}"
+            )
         for f in fields(self):
+            if f.name == "progress_reference":
+                continue
             value = getattr(self, f.name)
             if isinstance(value, bool) or not isinstance(value, Real):
                 raise ValueError(f"{f.name} must be a number, got {value!r}")
@@ -186,6 +207,7 @@ def _check_arrays(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     out = {name: np.asarray(arrays[name]) for name in LABEL_INPUTS}
     expected = {
         "ego": ("S", len(EGO_FEATURES)),
+        "traj": ("S", TRAJ_STEPS, 3),
         "agents": ("S", "K", len(AGENT_FEATURES)),
         "agent_mask": ("S", "K"),
         "agent_future": ("S", "K", FUTURE_STEPS, 3),
@@ -608,9 +630,17 @@ def _lane_keeping(anc: _Anchors, ch: dict[str, torch.Tensor], cfg: LabelConfig) 
 
 
 def _progress(
-    anc: _Anchors, route: torch.Tensor, good: torch.Tensor, cfg: LabelConfig
+    anc: _Anchors,
+    route: torch.Tensor,
+    good: torch.Tensor,
+    expert_end: torch.Tensor,
+    cfg: LabelConfig,
 ) -> torch.Tensor:
-    """Progress flags (Sc, V) from the route (Sc, R, 2) and the safe anchors ``good``."""
+    """Progress flags (Sc, V).
+
+    From the route (Sc, R, 2), the safe anchors ``good`` (Sc, V) and the expert's position at
+    3.0 s ``expert_end`` (Sc, 2).
+    """
     a = route[:, :-1]
     seg = _Segments(
         a[..., 0],
@@ -622,17 +652,25 @@ def _progress(
     )
     s0 = torch.cumsum(seg.length, dim=1) - seg.length  # (Sc, R-1)
     w_along, w_perp = seg.weights()
-    along = torch.matmul(anc.ends_xy1, w_along)  # (Sc, V+1, R-1)
-    d2 = (along.abs() - seg.h[:, None]).clamp_min_(0.0).square_()
-    d2 += torch.matmul(anc.ends_xy1, w_perp).square_()
-    nearest = d2.argmin(2, keepdim=True)  # the first one on a tie
-    h = torch.gather(seg.h[:, None].expand_as(d2), 2, nearest)
-    s_along = (torch.gather(along, 2, nearest) + h).clamp_(min=torch.zeros_like(h), max=2 * h)
-    s = (torch.gather(s0[:, None].expand_as(d2), 2, nearest) + s_along).squeeze(2)
+
+    def arc_length(points_xy1: torch.Tensor) -> torch.Tensor:
+        along = torch.matmul(points_xy1, w_along)  # (Sc, P, R-1)
+        d2 = (along.abs() - seg.h[:, None]).clamp_min_(0.0).square_()
+        d2 += torch.matmul(points_xy1, w_perp).square_()
+        nearest = d2.argmin(2, keepdim=True)  # the first one on a tie
+        h = torch.gather(seg.h[:, None].expand_as(d2), 2, nearest)
+        s_along = (torch.gather(along, 2, nearest) + h).clamp_(min=torch.zeros_like(h), max=2 * h)
+        return (torch.gather(s0[:, None].expand_as(d2), 2, nearest) + s_along).squeeze(2)
+
+    s = arc_length(anc.ends_xy1)  # (Sc, V+1): the anchors' ends, then the origin
     prog = s[:, :-1] - s[:, -1:]  # (Sc, V)
-    any_good = good.any(1, keepdim=True)
-    best = torch.where(good | ~any_good, prog, -math.inf).amax(1, keepdim=True)
-    return (prog >= cfg.progress_ratio * best) | (best < cfg.min_progress)
+    if cfg.progress_reference == "expert":
+        end_xy1 = torch.cat([expert_end, torch.ones_like(expert_end[:, :1])], dim=1)
+        reference = arc_length(end_xy1[:, None]) - s[:, -1:]  # (Sc, 1)
+    else:
+        any_good = good.any(1, keepdim=True)
+        reference = torch.where(good | ~any_good, prog, -math.inf).amax(1, keepdim=True)
+    return (prog >= cfg.progress_ratio * reference) | (reference < cfg.min_progress)
 
 
 # ------------------------------------------------------------------------------ entry point
@@ -743,7 +781,7 @@ def _label_chunks(
         ch["agent_valid"] = ch["agent_mask"][..., None] & ch["agent_future_mask"]
         no_col = ~_collisions(anc, ch)
         lane = _lane_keeping(anc, ch, cfg)
-        prog = _progress(anc, ch["label_route"], no_col & lane, cfg)
+        prog = _progress(anc, ch["label_route"], no_col & lane, ch["traj"][:, -1, :2], cfg)
         out["no_collision"][sl] = no_col.cpu().numpy()
         out["lane_keeping"][sl] = lane.cpu().numpy()
         out["progress"][sl] = prog.cpu().numpy()
@@ -752,6 +790,7 @@ def _label_chunks(
 __all__ = [
     "LABEL_INPUTS",
     "LABEL_KEYS",
+    "PROGRESS_REFERENCES",
     "TIE_TOLERANCE",
     "LabelConfig",
     "anchor_states_10hz",

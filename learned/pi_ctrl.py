@@ -31,8 +31,29 @@ from learned.encoder import (
 )
 from learned.schema import CTRL_STEPS, DP_STEPS, POLICY_DT
 
-DEFAULT_STEER_BINS = (-0.7, -0.5, -0.3, -0.2, -0.1, 0.0, 0.1, 0.2, 0.3, 0.5, 0.7)
-"""The release's steer bins made symmetric."""
+DEFAULT_STEER_BINS = (
+    -1.0,
+    -0.85,
+    -0.7,
+    -0.5,
+    -0.3,
+    -0.2,
+    -0.1,
+    0.0,
+    0.1,
+    0.2,
+    0.3,
+    0.5,
+    0.7,
+    0.85,
+    1.0,
+)
+"""The release's steer bins made symmetric, extended to full lock.
+
+The release stops at 0.7, but our tuple's steer is a fraction of a speed-dependent wheel-angle
+budget and the expert turns at full lock in the roundabout (6 % of its samples there, 1 % of all
+of them beyond 0.7): a decoder capped at 0.7 under-steers those turns in every step. Checkpoints
+keep the bins they were trained with (``ControlDecoderConfig.steer_bins`` in their config)."""
 DEFAULT_THROTTLE_BINS = (0.0, 0.3, 0.5, 0.7, 1.0)
 FREQUENCIES_HZ = (2, 10)
 """Rates [Hz] a control sequence (pi_ctrl's or pi_dp's) can be predicted at."""

@@ -9,6 +9,7 @@ import pytest
 
 from learned.labels import (
     LABEL_INPUTS,
+    PROGRESS_REFERENCES,
     TIE_TOLERANCE,
     LabelConfig,
     anchor_states_10hz,
@@ -154,9 +155,13 @@ def ref_labels(anchors: np.ndarray, arr: dict, cfg: LabelConfig) -> dict[str, np
                 keep = keep and ok
             out["lane_keeping"][s, v] = 1.0 if keep else 0.0
             progress[v] = project((float(anchors[v, -1, 0]), float(anchors[v, -1, 1]))) - origin
-        good = (out["no_collision"][s] > 0) & (out["lane_keeping"][s] > 0)
-        best = progress[good].max() if good.any() else progress.max()
-        flags = (progress >= cfg.progress_ratio * best) | (best < cfg.min_progress)
+        if cfg.progress_reference == "expert":
+            end = arr["traj"][s, -1]
+            reference = project((float(end[0]), float(end[1]))) - origin
+        else:
+            good = (out["no_collision"][s] > 0) & (out["lane_keeping"][s] > 0)
+            reference = progress[good].max() if good.any() else progress.max()
+        flags = (progress >= cfg.progress_ratio * reference) | (reference < cfg.min_progress)
         out["progress"][s] = flags.astype(np.float32)
     return out
 
@@ -193,8 +198,11 @@ def empty_arrays(s: int = 1) -> dict[str, np.ndarray]:
     route[..., 0] = 3.0 * np.arange(R)
     ego = np.zeros((s, 10), np.float32)
     ego[:, 0] = 10.0  # speed [m/s]
+    traj = np.zeros((s, 6, 3), np.float32)
+    traj[..., 0] = 5.0 * np.arange(1, 7)  # the expert drives on along +x at 10 m/s
     return {
         "ego": ego,
+        "traj": traj,
         "agents": np.zeros((s, K, 9), np.float32),
         "agent_mask": np.zeros((s, K), bool),
         "agent_future": np.zeros((s, K, 30, 3), np.float32),
@@ -286,6 +294,9 @@ def random_arrays(rng: np.random.Generator, s: int) -> dict[str, np.ndarray]:
             arr["agent_future_mask"][i, k] = rng.random(30) > 0.2
         arr["label_route"][i, :, 1] = curve * arr["label_route"][i, :, 0] ** 2
         arr["label_route"][i] += rng.normal(0, 0.5, 2).astype(np.float32)
+        end = rng.choice([0.3, rng.uniform(0.0, 45.0)])  # the expert waits or drives on
+        arr["traj"][i, :, 0] = end * np.arange(1, 7) / 6
+        arr["traj"][i, :, 1] = rng.normal(0, 1.0)
     return arr
 
 
@@ -305,12 +316,13 @@ def test_random_cases_match_the_reference(seed: int) -> None:
     rng = np.random.default_rng(seed)
     anchors = random_anchors(rng, 20)
     arr = random_speeds(np.random.default_rng(100 + seed), random_arrays(rng, 4))
-    cfg = LabelConfig(collision_margin=0.1 * seed)
-    got = metric_labels(anchors, arr, cfg, chunk=3)
-    want = ref_labels(anchors, arr, cfg)
-    for key in want:
-        assert got[key].dtype == np.float32 and got[key].shape == (4, 20)
-        np.testing.assert_array_equal(got[key], want[key], err_msg=key)
+    for reference in PROGRESS_REFERENCES:
+        cfg = LabelConfig(collision_margin=0.1 * seed, progress_reference=reference)
+        got = metric_labels(anchors, arr, cfg, chunk=3)
+        want = ref_labels(anchors, arr, cfg)
+        for key in want:
+            assert got[key].dtype == np.float32 and got[key].shape == (4, 20)
+            np.testing.assert_array_equal(got[key], want[key], err_msg=f"{key} ({reference})")
     # the cases are not degenerate
     for key in ("no_collision", "lane_keeping", "speed_limit"):
         assert 0.1 <= got[key].mean() <= 0.9, key
@@ -461,23 +473,42 @@ def test_progress_ratio_and_safe_best() -> None:
     anchors = np.stack([line_anchor(x) for x in (30.0, 25.0, 21.0, 5.0)])
     set_agent(arr, 1, 0, 33.0, 0.0)  # blocks the 30 m anchor from 2.6 s on
     arr["agent_future_mask"][1, 0, :25] = False
-    got = metric_labels(anchors, arr)
+    best = LabelConfig(progress_reference="best")
+    got = metric_labels(anchors, arr, best)
     np.testing.assert_array_equal(got["no_collision"][1], [0, 1, 1, 1])
     np.testing.assert_array_equal(got["progress"][0], [1, 1, 0, 0])  # best 30: >= 24
     np.testing.assert_array_equal(got["progress"][1], [1, 1, 1, 0])  # best safe 25: >= 20 now
-    strict = metric_labels(anchors, arr, LabelConfig(progress_ratio=1.0))["progress"]
-    np.testing.assert_array_equal(strict[0], [1, 0, 0, 0])
+    strict = LabelConfig(progress_ratio=1.0, progress_reference="best")
+    np.testing.assert_array_equal(metric_labels(anchors, arr, strict)["progress"][0], [1, 0, 0, 0])
     # nothing is safe: the best over all anchors counts
     arr["label_lane_mask"][2] = False
-    np.testing.assert_array_equal(metric_labels(anchors, arr)["progress"][2], [1, 1, 0, 0])
+    np.testing.assert_array_equal(metric_labels(anchors, arr, best)["progress"][2], [1, 1, 0, 0])
+
+
+def test_progress_against_the_expert() -> None:
+    # the paper's reference: the expert's own progress, whatever the anchors can do
+    arr = empty_arrays(3)
+    arr["traj"][1, :, 0] = np.linspace(3.0, 20.0, 6)  # the expert covers 20 m
+    arr["traj"][2, :, 0] = np.linspace(0.1, 0.5, 6)  # the expert waits (0.5 m)
+    anchors = np.stack([line_anchor(x) for x in (30.0, 25.0, 16.0, 5.0)])
+    got = metric_labels(anchors, arr)["progress"]
+    np.testing.assert_array_equal(got[0], [1, 1, 0, 0])  # expert 30 m: >= 24
+    np.testing.assert_array_equal(got[1], [1, 1, 1, 0])  # expert 20 m: >= 16
+    np.testing.assert_array_equal(got[2], [1, 1, 1, 1])  # a waiting expert fails no anchor
+    # a collision does not lower the reference (it does for "best")
+    set_agent(arr, 0, 0, 33.0, 0.0)
+    arr["label_lane_mask"][0] = False
+    np.testing.assert_array_equal(metric_labels(anchors, arr)["progress"][0], [1, 1, 0, 0])
 
 
 def test_no_progress_possible_means_all_progress() -> None:
     arr = empty_arrays(1)
     anchors = np.stack([line_anchor(0.5), line_anchor(0.0), line_anchor(-2.0)])
-    got = metric_labels(anchors, arr, LabelConfig(min_progress=1.0))["progress"]
+    cfg = LabelConfig(min_progress=1.0, progress_reference="best")
+    got = metric_labels(anchors, arr, cfg)["progress"]
     np.testing.assert_array_equal(got, [[1, 1, 1]])
-    got = metric_labels(anchors, arr, LabelConfig(min_progress=0.4))["progress"]
+    cfg = LabelConfig(min_progress=0.4, progress_reference="best")
+    got = metric_labels(anchors, arr, cfg)["progress"]
     np.testing.assert_array_equal(got, [[1, 0, 0]])
 
 
@@ -485,8 +516,12 @@ def test_progress_measured_along_the_route_from_the_origin() -> None:
     arr = empty_arrays(1)
     arr["label_route"][0, :, 0] -= 6.0  # the route starts behind the ego
     anchors = np.stack([line_anchor(20.0, 3.0), line_anchor(16.0, -1.0), line_anchor(14.0)])
-    got = metric_labels(anchors, arr, LabelConfig(progress_ratio=0.85))["progress"]
+    cfg = LabelConfig(progress_ratio=0.85, progress_reference="best")
+    got = metric_labels(anchors, arr, cfg)["progress"]
     np.testing.assert_array_equal(got, [[1, 0, 0]])  # 20 m best, 16 < 17
+    arr["traj"][0, :, 0] = np.linspace(3.0, 18.0, 6)  # the expert's 18 m, from the origin
+    got = metric_labels(anchors, arr, LabelConfig(progress_ratio=0.85))["progress"]
+    np.testing.assert_array_equal(got, [[1, 1, 0]])  # >= 15.3
 
 
 # ------------------------------------------------------------------ speed limit
@@ -579,6 +614,7 @@ def test_errors_name_the_field() -> None:
         ("max_heading_error", 4.0),
         ("progress_ratio", 1.5),
         ("min_progress", -1.0),
+        ("progress_reference", "nope"),
         ("speed_tolerance", -0.1),
         ("speed_decel", 0.0),
     ],

@@ -395,7 +395,9 @@ def test_ctrl_shapes_and_decode():
     logits = {
         "brake": torch.tensor([[1.0, 0.0, -3.0, 0.3]]),  # p(0.3) = 0.574 < 0.6
         "throttle": torch.zeros(1, 4, nt).index_fill(2, torch.tensor([3]), 5.0),
-        "steer": torch.zeros(1, 4, ns).index_fill(2, torch.tensor([1]), 5.0),
+        "steer": torch.zeros(1, 4, ns).index_fill(
+            2, torch.tensor([cfg.steer_bins.index(-0.5)]), 5.0
+        ),
     }
     dec = ctrl.decode(logits)
     controls = dec["controls"]
@@ -416,8 +418,14 @@ def test_ctrl_targets_nearest_bin():
     torch.testing.assert_close(tgt["throttle_idx"], torch.tensor([[0, 3, 4, 0]]))
     steer_bins = torch.tensor(ctrl.cfg.steer_bins)
     torch.testing.assert_close(
-        steer_bins[tgt["steer_idx"][0]], torch.tensor([0.0, -0.5, 0.7, -0.7])
+        steer_bins[tgt["steer_idx"][0]], torch.tensor([0.0, -0.5, 0.7, -1.0])
     )
+
+
+def test_ctrl_bins_reach_full_lock():
+    # the expert steers at full lock in tight turns; the decoder must be able to say so
+    cfg = ControlDecoderConfig()
+    assert min(cfg.steer_bins) == -1.0 and max(cfg.steer_bins) == 1.0
 
 
 def test_ctrl_config_validation():
