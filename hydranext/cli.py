@@ -231,14 +231,14 @@ def _openloop(args: argparse.Namespace) -> int:
     _pin_threads()
     import json
 
-    from learned.collect import load_collection
+    from learned.collect import load_collections
     from learned.openloop import format_report, openloop_report
     from learned.policies import checkpoint_path
     from learned.train import load_model
 
     try:
         model, record = load_model(checkpoint_path(args.checkpoint))
-        arrays, _ = load_collection(args.data)
+        arrays, _ = load_collections(args.data)
     except ValueError as exc:
         print(f"hydranext openloop: {exc}", file=sys.stderr)
         return 2
@@ -551,11 +551,17 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument(
         "--checkpoint", default="checkpoints/hydranext", help="checkpoint (%(default)s)"
     )
-    cal.add_argument("--data", default="data/train", help="its collection (%(default)s)")
+    cal.add_argument(
+        "--data", default="data/train", help="its collection(s), comma list (%(default)s)"
+    )
     cal.set_defaults(func=_calibrate)
 
     tr = sub.add_parser("train", help="train pi_traj, pi_ctrl and pi_dp on a collection")
-    tr.add_argument("--data", default="data/train", help="collection directory (%(default)s)")
+    tr.add_argument(
+        "--data",
+        default="data/train",
+        help="collection directory, or a comma list of them trained on as one (%(default)s)",
+    )
     tr.add_argument(
         "--out", default="checkpoints/hydranext", help="checkpoint directory (%(default)s)"
     )

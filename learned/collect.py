@@ -391,3 +391,91 @@ def load_collection(
     if math.prod(arrays["step"].shape) == 0:
         raise ValueError(f"{directory}: the collection holds no samples")
     return arrays, manifest
+
+
+def parse_collection_dirs(value: str | os.PathLike | list) -> list[Path]:
+    """Read ``--data``: one collection directory, a comma list of them, or a list.
+
+    Raises
+    ------
+    ValueError
+        If no directory is named or one is named twice.
+    """
+    if isinstance(value, (str, os.PathLike)):
+        parts = [p.strip() for p in str(value).split(",")]
+    else:
+        parts = [str(p).strip() for p in value]
+    if not parts or any(not p for p in parts):
+        raise ValueError(f"collection directories must be non-empty names, got {value!r}")
+    paths = [Path(p) for p in parts]
+    if len({p.resolve() for p in paths}) != len(paths):
+        raise ValueError(f"a collection directory is named twice in {value!r}")
+    return paths
+
+
+def load_collections(
+    directories: str | os.PathLike | list, verify: bool = True
+) -> tuple[dict[str, np.ndarray], dict]:
+    """Load one collection, or several as one training set.
+
+    One directory gives exactly :func:`load_collection`'s result. Several are concatenated in
+    the order given; their manifest lists every shard (with its episodes), the union of the
+    scenarios and seeds, and the parts. Its ``content_hash`` is the SHA-256 of the parts'
+    hashes in order, so it names the combination. Episodes must not repeat across the parts
+    (the same scenario and seed in two collections would leak between the training and the
+    validation episodes).
+
+    Parameters
+    ----------
+    directories : path, comma list of paths, or list of paths
+        The collection directories.
+    verify : bool
+        Check every shard's SHA-256 against its manifest.
+
+    Returns
+    -------
+    arrays : dict of str to ndarray
+    manifest : dict
+
+    Raises
+    ------
+    ValueError
+        On a bad directory list, any error of :func:`load_collection` (naming the directory),
+        or an episode held by two of the collections.
+    """
+    paths = parse_collection_dirs(directories)
+    if len(paths) == 1:
+        return load_collection(paths[0], verify=verify)
+    loaded = [load_collection(p, verify=verify) for p in paths]
+    seen: dict[tuple[str, int], Path] = {}
+    for path, (_, manifest) in zip(paths, loaded, strict=True):
+        for shard in manifest["shards"]:
+            for episode in shard["episodes"]:
+                key = (episode["scenario"], int(episode["seed"]))
+                if key in seen:
+                    raise ValueError(
+                        f"episode {key[0]} seed {key[1]} is in both {seen[key]} and {path}"
+                    )
+                seen[key] = path
+    from sim.scenarios import SCENARIO_IDS
+
+    arrays = {name: np.concatenate([a[name] for a, _ in loaded]) for name in loaded[0][0]}
+    manifests = [m for _, m in loaded]
+    scenarios = {s for m in manifests for s in m["config"]["scenarios"]}
+    digest = hashlib.sha256("+".join(m["content_hash"] for m in manifests).encode())
+    manifest = {
+        "schema_version": SCHEMA_VERSION,
+        "complete": True,
+        "content_hash": digest.hexdigest(),
+        "samples": int(sum(m["samples"] for m in manifests)),
+        "shards": [s for m in manifests for s in m["shards"]],
+        "config": {
+            "scenarios": [s for s in SCENARIO_IDS if s in scenarios],
+            "seeds": sorted({int(s) for m in manifests for s in m["config"]["seeds"]}),
+        },
+        "parts": [
+            {"directory": str(p), "content_hash": m["content_hash"], "samples": m["samples"]}
+            for p, m in zip(paths, manifests, strict=True)
+        ],
+    }
+    return arrays, manifest

@@ -304,7 +304,7 @@ def validate(model: HydraModel, data: TrainingSet, config: TrainConfig, seed: in
 
 
 def train(
-    data_dir: str | os.PathLike,
+    data_dir: str | os.PathLike | list,
     out_dir: str | os.PathLike,
     config: TrainConfig | None = None,
     progress: bool = True,
@@ -313,8 +313,9 @@ def train(
 
     Parameters
     ----------
-    data_dir : path
-        A complete collection (``hydranext collect``).
+    data_dir : path, comma list of paths, or list of paths
+        A complete collection (``hydranext collect``), or several trained on as one
+        (:func:`learned.collect.load_collections`).
     out_dir : path
         The checkpoint directory; ``train_state.pt``, ``log.csv`` and the label cache live in
         ``<out_dir>/work`` (resumed from when present and the config matches).
@@ -328,14 +329,14 @@ def train(
     pathlib.Path
         The checkpoint directory.
     """
-    from learned.collect import load_collection
+    from learned.collect import load_collections
 
     cfg = config if config is not None else TrainConfig()
     torch.set_num_threads(cfg.threads)
     out = Path(out_dir)
     work = out / "work"
     work.mkdir(parents=True, exist_ok=True)
-    arrays, manifest = load_collection(data_dir)
+    arrays, manifest = load_collections(data_dir)
     anchors, labels = vocabulary_and_labels(arrays, cfg, work, manifest["content_hash"], progress)
     train_idx, val_idx = episode_split(arrays, cfg.val_fraction, cfg.seed)
     if cfg.exclude_failed:
@@ -445,6 +446,7 @@ def train(
             "val_samples": int(val_idx.size),
             "scenarios": manifest["config"]["scenarios"],
             "seeds": [min(manifest["config"]["seeds"]), max(manifest["config"]["seeds"])],
+            **({"parts": manifest["parts"]} if "parts" in manifest else {}),
         },
         "validation": val_metrics,
         "brake_calibration": calibration,
@@ -610,7 +612,7 @@ def calibrate(
 
 
 def recalibrate(
-    checkpoint_dir: str | os.PathLike, data_dir: str | os.PathLike, progress: bool = True
+    checkpoint_dir: str | os.PathLike, data_dir: str | os.PathLike | list, progress: bool = True
 ) -> dict:
     """Redo a checkpoint's calibrations on its validation episodes and rewrite its config.
 
@@ -623,8 +625,8 @@ def recalibrate(
     ----------
     checkpoint_dir : path
         A checkpoint directory (``hydranext train``).
-    data_dir : path
-        Its training collection.
+    data_dir : path, comma list of paths, or list of paths
+        Its training collection(s), in the order it was trained on.
     progress : bool
         Print what was chosen.
 
@@ -639,10 +641,10 @@ def recalibrate(
         If ``data_dir`` is not the checkpoint's collection, or it holds no validation episodes.
     """
     from learned.checkpoint import write_config
-    from learned.collect import load_collection
+    from learned.collect import load_collections
 
     model, record = load_model(checkpoint_dir)
-    arrays, manifest = load_collection(data_dir)
+    arrays, manifest = load_collections(data_dir)
     if manifest["content_hash"] != record["data"]["content_hash"]:
         raise ValueError(
             f"{data_dir} holds collection {manifest['content_hash'][:12]}, but "

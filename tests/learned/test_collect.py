@@ -194,3 +194,58 @@ def test_episode_samples_skip_perturbed_windows_and_align_labels():
     mask = arrays["agent_future_mask"][i, 0]
     assert mask[:19].all() and not mask[19:].any()
     np.testing.assert_allclose(future[:19, 0], 10.0 + 2.0 * np.arange(1, 20))
+
+
+def _split_collection(out, tmp_path):
+    """Two one-shard collections made from the two-shard fixture."""
+    manifest = json.loads((out / "manifest.json").read_text())
+    parts = []
+    for k, entry in enumerate(manifest["shards"]):
+        part = tmp_path / f"part{k}"
+        part.mkdir()
+        shutil.copy(out / entry["name"], part / entry["name"])
+        seeds = [e["seed"] for e in entry["episodes"]]
+        single = dict(
+            manifest,
+            shards=[entry],
+            shards_total=1,
+            samples=sum(e["samples"] for e in entry["episodes"]),
+            content_hash=collect_mod.content_hash([entry]),
+            config=dict(manifest["config"], seeds=seeds),
+        )
+        (part / "manifest.json").write_text(json.dumps(single))
+        parts.append(part)
+    return parts
+
+
+def test_several_collections_load_as_one(collection, tmp_path):
+    out, manifest = collection
+    whole, _ = load_collection(out)
+    first, second = _split_collection(out, tmp_path)
+    arrays, merged = collect_mod.load_collections(f"{first},{second}")
+    for name in whole:
+        np.testing.assert_array_equal(arrays[name], whole[name], err_msg=name)
+    assert merged["samples"] == manifest["samples"]
+    assert merged["config"]["seeds"] == [3, 6]
+    assert [p["directory"] for p in merged["parts"]] == [str(first), str(second)]
+    # the hash names the combination and its order
+    _, swapped = collect_mod.load_collections([second, first])
+    one = load_collection(first)[1]["content_hash"]
+    assert len({merged["content_hash"], swapped["content_hash"], one}) == 3
+    # one directory is load_collection exactly
+    assert collect_mod.load_collections(str(out))[1] == load_collection(out)[1]
+
+
+def test_several_collections_reject_repeats(collection, tmp_path):
+    out, _ = collection
+    first, _ = _split_collection(out, tmp_path)
+    twin = tmp_path / "twin"
+    shutil.copytree(first, twin)
+    with pytest.raises(ValueError, match="seed 3 is in both"):
+        collect_mod.load_collections([first, twin])
+    with pytest.raises(ValueError, match="named twice"):
+        collect_mod.load_collections(f"{first},{first}")
+    with pytest.raises(ValueError, match="non-empty"):
+        collect_mod.load_collections(f"{first},")
+    with pytest.raises(ValueError, match="no manifest"):
+        collect_mod.load_collections([first, tmp_path / "missing"])
