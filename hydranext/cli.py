@@ -73,7 +73,9 @@ def _eval(args: argparse.Namespace) -> int:
 
     if args.policy is None:
         args.policy = ",".join(POLICY_NAMES) if args.full else DEFAULT_COMPARISON
-    policies = [p.strip() for p in args.policy.split(",") if p.strip()]
+    from planner.registry import split_policy_list
+
+    policies = split_policy_list(args.policy)
     if not policies:
         print(
             f"empty policy selection {args.policy!r}; choose from {', '.join(POLICY_NAMES)}",

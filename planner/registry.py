@@ -181,6 +181,26 @@ def parse_policy_name(name: str) -> tuple[str, dict]:
     return base, settings
 
 
+def split_policy_list(text: str) -> list[str]:
+    """Split a comma list of policy names, keeping a variant's own settings together.
+
+    ``"idm,hydranext@ckpt=a,tracker=lqr,hydranext@tau=1"`` gives ``["idm",
+    "hydranext@ckpt=a,tracker=lqr", "hydranext@tau=1"]``: an item that names no registered
+    policy but holds ``key=value`` continues the variant before it. Empty items are dropped;
+    the names are checked by :func:`parse_policy_name` where they are used.
+    """
+    names: list[str] = []
+    for item in (part.strip() for part in str(text).split(",")):
+        if not item:
+            continue
+        base = item.partition("@")[0]
+        if names and "@" in names[-1] and "=" in item and "@" not in item and base not in POLICIES:
+            names[-1] = f"{names[-1]},{item}"
+        else:
+            names.append(item)
+    return names
+
+
 _TRACKER_NAMES = {"pid": "pid", "lqr": "lqr", "mpc": "mpc-osqp"}
 
 

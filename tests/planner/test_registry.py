@@ -77,3 +77,16 @@ def test_bad_variants_are_named(bad, match, monkeypatch):
     with pytest.raises(ValueError, match=match):
         parse_policy_name(bad)
         make_policy(bad)
+
+
+def test_policy_lists_keep_variant_settings_together():
+    from planner.registry import split_policy_list
+
+    text = "idm, hydranext@ckpt=checkpoints/a,tracker=lqr,hydranext@tau=1,expert,"
+    names = split_policy_list(text)
+    assert names == ["idm", "hydranext@ckpt=checkpoints/a,tracker=lqr", "hydranext@tau=1", "expert"]
+    assert split_policy_list("hydranext@n=5,tau=3") == ["hydranext@n=5,tau=3"]
+    # a stray setting with no variant before it stays an item (and fails where it is parsed)
+    assert split_policy_list("tau=1,idm") == ["tau=1", "idm"]
+    for name in names:
+        parse_policy_name(name)
