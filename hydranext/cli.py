@@ -72,7 +72,7 @@ def _eval(args: argparse.Namespace) -> int:
     from sim.seeds import EVAL_SEEDS, parse_seeds
 
     if args.policy is None:
-        args.policy = ",".join(POLICY_NAMES) if args.full else DEFAULT_COMPARISON
+        args.policy = ",".join(POLICY_NAMES + FULL_TABLE_EXTRA) if args.full else DEFAULT_COMPARISON
     from planner.registry import split_policy_list
 
     policies = split_policy_list(args.policy)
@@ -216,6 +216,7 @@ def _train(args: argparse.Namespace) -> int:
             dp_hz=args.dp_hz,
             exclude_failed=args.exclude_failed,
             ego_status=args.ego_status,
+            progress_reference=args.progress_reference,
             metrics=tuple(m.strip() for m in args.metrics.split(",") if m.strip()),
             log_every=min(25, args.steps),
             eval_every=min(250, args.steps),
@@ -279,6 +280,8 @@ def _heads(args: argparse.Namespace) -> int:
 
 
 DEMO_POLICIES = "expert,traj+pid,ctrl,dp-rand,hydranext"
+FULL_TABLE_EXTRA = ("hydranext@tracker=pid",)
+"""Rows of ``eval --full`` beyond the named policies: the paper's exact PID(T) candidate."""
 
 
 def _calibrate(args: argparse.Namespace) -> int:
@@ -579,6 +582,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--exclude-failed",
         action="store_true",
         help="train only on episodes the expert completed (validation keeps all)",
+    )
+    tr.add_argument(
+        "--progress-reference",
+        choices=("best", "expert"),
+        default="best",
+        help="progress label against the best safe anchor (NAVSIM) or the expert (the paper)",
     )
     tr.add_argument(
         "--metrics",

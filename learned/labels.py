@@ -41,13 +41,14 @@ progress
     ``progress_ratio * reference``, and every anchor gets 1 where ``reference < min_progress``.
     The reference is set by ``progress_reference``:
 
-    - ``"expert"`` (default, the paper's: "normalize the ego distance by the expert's"): the
-      progress of the expert's own position at 3.0 s (the sample's ``traj``). Where the expert
-      waits, every anchor passes.
-    - ``"best"`` (NAVSIM's): the largest progress over the anchors of the sample with
+    - ``"best"`` (default, NAVSIM's): the largest progress over the anchors of the sample with
       no_collision = 1 and lane_keeping = 1, over all anchors if none qualifies. At a give-way
       line this fails every waiting anchor whenever some anchor that goes is clear of the
       traffic for 3 s, however close the traffic is to the conflict after that.
+    - ``"expert"`` (the paper's: "normalize the ego distance by the expert's"): the progress
+      of the expert's own position at 3.0 s (the sample's ``traj``). Where the expert waits,
+      every anchor passes. It did not drive better here (docs/results.md), so it is an option
+      (``hydranext train --progress-reference expert``).
 speed_limit
     0 if a segment of the anchor is faster than the posted limit where it ends (the nearest
     label-lane point's ``speed_limit``) by more than ``speed_tolerance``, unless the anchor is
@@ -104,7 +105,7 @@ LABEL_INPUTS = (
     "label_route",
 )
 """The sample fields :func:`metric_labels` reads."""
-PROGRESS_REFERENCES = ("expert", "best")
+PROGRESS_REFERENCES = ("best", "expert")
 """What the progress label measures against (:class:`LabelConfig`)."""
 TIE_TOLERANCE = 1e-3
 """Segments this close [m] to the nearest distance count as nearest too (lane keeping)."""
@@ -138,8 +139,8 @@ class LabelConfig:
     min_progress : float
         Below this reference progress [m] every anchor counts as progressing.
     progress_reference : {"expert", "best"}
-        What progress is measured against: the expert's (the paper's) or the best safe
-        anchor's (NAVSIM's).
+        What progress is measured against: the best safe anchor's (NAVSIM's) or the
+        expert's (the paper's).
     speed_tolerance : float
         Relative margin above a speed limit that still passes (the infraction monitor allows
         0.1 for 1 s; the label is stricter so that a passing anchor stays clear of it).
@@ -156,7 +157,7 @@ class LabelConfig:
     min_progress: float = 1.0
     speed_tolerance: float = 0.05
     speed_decel: float = 3.0
-    progress_reference: str = "expert"
+    progress_reference: str = "best"
 
     def __post_init__(self) -> None:
         if self.progress_reference not in PROGRESS_REFERENCES:

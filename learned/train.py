@@ -114,6 +114,8 @@ class TrainConfig:
     metrics : tuple of str
         pi_traj's metric heads, a subset of :data:`learned.pi_traj.METRIC_HEADS` in its order
         (all four by default; the first three are the checkpoints before ``speed_limit``).
+    progress_reference : {"best", "expert"}
+        What the progress label measures against (:class:`learned.labels.LabelConfig`).
     """
 
     steps: int = 5000
@@ -137,8 +139,14 @@ class TrainConfig:
     exclude_failed: bool = False
     ego_status: str = "status"
     metrics: tuple[str, ...] = METRIC_HEADS
+    progress_reference: str = "best"
+
+    def label_config(self) -> LabelConfig:
+        """Return the metric-label parameters this recipe trains on."""
+        return LabelConfig(progress_reference=self.progress_reference)
 
     def __post_init__(self) -> None:
+        self.label_config()  # validates progress_reference, naming it
         object.__setattr__(self, "metrics", tuple(self.metrics))
         TrajectoryDecoderConfig(metrics=self.metrics)  # validates, naming the field
         if self.ego_status not in EGO_STATUS_CHOICES:
@@ -198,7 +206,8 @@ def vocabulary_and_labels(
     from learned.labels import metric_labels
     from learned.vocabulary import build_vocabulary
 
-    label_key = hashlib.sha256(json.dumps(asdict(LabelConfig()), sort_keys=True).encode())
+    label_config = config.label_config()
+    label_key = hashlib.sha256(json.dumps(asdict(label_config), sort_keys=True).encode())
     key = f"{data_hash[:16]}-v{config.vocab_size}-s{config.seed}-l{label_key.hexdigest()[:8]}"
     path = cache_dir / f"labels-{key}.npz"
     if path.exists():
@@ -214,7 +223,7 @@ def vocabulary_and_labels(
     if progress:
         print(f"vocabulary: {config.vocab_size} anchors in {time.perf_counter() - start:.1f} s")
     start = time.perf_counter()
-    labels = metric_labels(anchors, arrays, LabelConfig())
+    labels = metric_labels(anchors, arrays, label_config)
     if progress:
         rates = ", ".join(f"{k} {labels[k].mean():.2f}" for k in LABEL_KEYS)
         took = time.perf_counter() - start
@@ -437,7 +446,7 @@ def train(
         "code_version": CODE_VERSION,
         "model": model_cfg.to_json(),
         "train": _json_config(cfg),
-        "label_config": asdict(LabelConfig()),
+        "label_config": asdict(cfg.label_config()),
         "vocab_size": cfg.vocab_size,
         "data": {
             "content_hash": manifest["content_hash"],
@@ -655,6 +664,7 @@ def recalibrate(
         vocab_size=int(train_cfg["vocab_size"]),
         seed=int(train_cfg["seed"]),
         val_fraction=float(train_cfg["val_fraction"]),
+        progress_reference=record.get("label_config", {}).get("progress_reference", "best"),
     )
     work = Path(checkpoint_dir) / "work"
     work.mkdir(parents=True, exist_ok=True)
@@ -686,9 +696,9 @@ def _json_config(cfg: TrainConfig) -> dict:
 def _resume_config(cfg: TrainConfig) -> dict:
     """Return the recipe a saved training state must match to be resumed.
 
-    The frequencies, ``exclude_failed``, ``ego_status`` and ``metrics`` enter only when they
-    differ from what training did before they existed, so that a training state saved then
-    (same recipe) still resumes.
+    The frequencies, ``exclude_failed``, ``ego_status``, ``metrics`` and ``progress_reference``
+    enter only when they differ from what training did before they existed, so that a training
+    state saved then (same recipe) still resumes.
     """
     record = _json_config(cfg)
     defaults = (
@@ -697,6 +707,7 @@ def _resume_config(cfg: TrainConfig) -> dict:
         ("exclude_failed", False),
         ("ego_status", "all"),
         ("metrics", list(LEGACY_METRIC_HEADS)),
+        ("progress_reference", "best"),
     )
     for name, default in defaults:
         if record.get(name) == default:

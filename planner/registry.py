@@ -202,6 +202,16 @@ def split_policy_list(text: str) -> list[str]:
 
 
 _TRACKER_NAMES = {"pid": "pid", "lqr": "lqr", "mpc": "mpc-osqp"}
+DEFAULT_TRACKER = "lqr"
+"""T's tracker in ``hydranext`` unless ``@tracker=`` says otherwise.
+
+The paper tracks T with TCP's PID (``hydranext@tracker=pid`` is that exact candidate set). Our
+port of that PID steers a third of what a junction turn at 5-9 m/s needs (it reads the
+heading angle to a waypoint 4-5 m ahead with gains made for CARLA's wheelbase and steering
+range); raising its gain 2.7-fold fixes the turns and overshoots the motorway lane changes.
+The LQR tracker follows T's curvature at every speed. Chosen on closed-loop validation seeds
+(5000-5003, not the evaluation range): docs/results.md, "T's tracker".
+"""
 
 
 def _variant(settings: dict) -> Policy:
@@ -229,7 +239,7 @@ def _variant(settings: dict) -> Policy:
         inference_steps=settings.get("steps"),
         proposal_source=settings.get("proposals", "dp"),
         brake_threshold=settings.get("brake", tuning.brake_threshold),
-        trajectory_tracker=_TRACKER_NAMES[settings.get("tracker", "pid")],
+        trajectory_tracker=_TRACKER_NAMES[settings.get("tracker", DEFAULT_TRACKER)],
     )
 
 
@@ -247,7 +257,9 @@ def _tuning_version(settings: dict) -> str:
         parts.append(f"tau={tuning.tau}")
     if "brake" not in settings and tuning.brake_threshold is not None:
         parts.append(f"brake={tuning.brake_threshold}")
-    return f"+tuning({','.join(parts)})" if parts else ""
+    tuned = f"+tuning({','.join(parts)})" if parts else ""
+    # the default tracker is part of the behaviour (it was PID(T) before)
+    return tuned + ("" if "tracker" in settings else f"+tracker({DEFAULT_TRACKER})")
 
 
 def policy_version(name: str) -> str:

@@ -491,14 +491,15 @@ def test_progress_against_the_expert() -> None:
     arr["traj"][1, :, 0] = np.linspace(3.0, 20.0, 6)  # the expert covers 20 m
     arr["traj"][2, :, 0] = np.linspace(0.1, 0.5, 6)  # the expert waits (0.5 m)
     anchors = np.stack([line_anchor(x) for x in (30.0, 25.0, 16.0, 5.0)])
-    got = metric_labels(anchors, arr)["progress"]
+    expert = LabelConfig(progress_reference="expert")
+    got = metric_labels(anchors, arr, expert)["progress"]
     np.testing.assert_array_equal(got[0], [1, 1, 0, 0])  # expert 30 m: >= 24
     np.testing.assert_array_equal(got[1], [1, 1, 1, 0])  # expert 20 m: >= 16
     np.testing.assert_array_equal(got[2], [1, 1, 1, 1])  # a waiting expert fails no anchor
     # a collision does not lower the reference (it does for "best")
     set_agent(arr, 0, 0, 33.0, 0.0)
     arr["label_lane_mask"][0] = False
-    np.testing.assert_array_equal(metric_labels(anchors, arr)["progress"][0], [1, 1, 0, 0])
+    np.testing.assert_array_equal(metric_labels(anchors, arr, expert)["progress"][0], [1, 1, 0, 0])
 
 
 def test_no_progress_possible_means_all_progress() -> None:
@@ -520,7 +521,8 @@ def test_progress_measured_along_the_route_from_the_origin() -> None:
     got = metric_labels(anchors, arr, cfg)["progress"]
     np.testing.assert_array_equal(got, [[1, 0, 0]])  # 20 m best, 16 < 17
     arr["traj"][0, :, 0] = np.linspace(3.0, 18.0, 6)  # the expert's 18 m, from the origin
-    got = metric_labels(anchors, arr, LabelConfig(progress_ratio=0.85))["progress"]
+    cfg = LabelConfig(progress_ratio=0.85, progress_reference="expert")
+    got = metric_labels(anchors, arr, cfg)["progress"]
     np.testing.assert_array_equal(got, [[1, 1, 0]])  # >= 15.3
 
 

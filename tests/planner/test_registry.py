@@ -19,7 +19,8 @@ def test_variant_settings_reach_the_planner(monkeypatch):
     assert policy.dp_config.num_proposals == 5
     assert (policy.dp_config.sampler, policy.dp_config.inference_steps) == ("ddpm", 7)
     assert policy.proposal_source == "ctrl"
-    assert policy.trajectory_tracker == "pid"
+    assert policy.trajectory_tracker == "lqr"  # the default (planner.registry.DEFAULT_TRACKER)
+    assert make_policy("hydranext@tracker=pid").trajectory_tracker == "pid"  # the paper's
     assert make_policy("hydranext@tracker=mpc").trajectory_tracker == "mpc-osqp"
     assert make_policy("hydranext@tracker=lqr").trajectory_tracker == "lqr"
 
@@ -50,7 +51,10 @@ def test_learned_policies_are_versioned_by_the_checkpoint(monkeypatch):
     monkeypatch.delenv("HYDRANEXT_CHECKPOINT", raising=False)
     sha = json.loads((DEFAULT_CHECKPOINT / "config.json").read_text())["weights_sha256"]
     version = policy_version("traj+pid")
-    assert policy_version("hydranext@tau=1") == version and version.startswith(sha + "+model-")
+    assert version.startswith(sha + "+model-")
+    # hydranext adds its default tracker, which changed; naming the tracker drops it
+    assert policy_version("hydranext@tau=1") == version + "+tracker(lqr)"
+    assert policy_version("hydranext@tau=1,tracker=pid") == version
     assert policy_version("expert") == ""
 
 
