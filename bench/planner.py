@@ -57,9 +57,10 @@ def main(
 ) -> dict:
     """Time the planner in closed loop and print/write the per-stage table."""
     torch.set_num_threads(1)
-    planner = HydraNeXtPolicy(
-        num_proposals=num_proposals, sampler=sampler, inference_steps=inference_steps
-    )
+    from planner.registry import make_policy
+
+    # the shipped policy (its default T-tracker and tuning), at the requested sampler setting
+    planner = make_policy(f"hydranext@n={num_proposals},sampler={sampler},steps={inference_steps}")
     timed = _Timed(planner)
     for scenarios in GROUPS.values():
         for scenario in scenarios[:1]:
@@ -73,11 +74,13 @@ def main(
             "inference_steps": inference_steps,
             "steps_timed": len(rows),
             "threads": 1,
+            "trajectory_tracker": planner.trajectory_tracker,
         }
     }
     lines = [
         f"planning step, {sampler.upper()}-{inference_steps}, N = {num_proposals}, "
-        f"{len(rows)} closed-loop steps, one thread",
+        f"{len(rows)} closed-loop steps, one thread; stage 'pid' is T's tracker "
+        f"({planner.trajectory_tracker})",
         "",
         "| stage | median ms | p95 ms |",
         "|---|---|---|",
