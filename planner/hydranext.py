@@ -390,9 +390,10 @@ class HydraNeXtPolicy(ProposalSampling, ModelPolicy):
                 props = props[good] if good.any() else None
 
         pid = None
+        t_name = "PID(T)" if self._tracker is None else f"{self.trajectory_tracker}(T)"
         if traj is not None:
             pid = self._branch(
-                "PID(T)" if self._tracker is None else f"{self.trajectory_tracker}(T)",
+                t_name,
                 lambda: self._track_t(traj, observation, speed),
                 fallbacks,
                 timings,
@@ -437,7 +438,7 @@ class HydraNeXtPolicy(ProposalSampling, ModelPolicy):
                 info.update(result.to_info())
                 return self._finish(record, info)
         if pid is not None:
-            fallbacks.append("using PID(T)")
+            fallbacks.append(f"using {t_name}")
             record.control = pid
         else:
             fallbacks.append("safe brake")
