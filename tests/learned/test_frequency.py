@@ -160,7 +160,8 @@ def test_shipped_checkpoint_drives_as_before(scene, monkeypatch):
         last.refinement.j,
     )
     sha = json.loads((DEFAULT_CHECKPOINT / "config.json").read_text())["weights_sha256"]
-    assert policy_version(f"hydranext@ckpt={DEFAULT_CHECKPOINT}") == policy_version("traj+pid")
+    named_version = policy_version(f"hydranext@ckpt={DEFAULT_CHECKPOINT}")
+    assert named_version == policy_version("traj+pid") + "+tracker(lqr)"
     assert policy_version("traj+pid").startswith(sha + "+model-")
 
 
