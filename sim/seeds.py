@@ -4,6 +4,9 @@ The two ranges are disjoint so that no evaluation episode is ever seen during tr
 
 - ``TRAIN_SEEDS = range(0, 10_000)``: data collection and training rollouts.
 - ``EVAL_SEEDS = range(100_000, 101_000)``: closed-loop evaluation only.
+- ``VALIDATION_SEEDS = range(5_000, 6_000)``: a part of the training range that the shipped
+  recipe never collects (it collects 0-89), for choosing settings in closed loop (T's tracker,
+  the brake tuning) without looking at the evaluation seeds.
 
 A seed is passed to ``env.reset(seed=...)``; every scenario is deterministic given its seed.
 """
@@ -15,6 +18,10 @@ TRAIN_SEEDS: range = range(0, 10_000)
 
 EVAL_SEEDS: range = range(100_000, 101_000)
 """Seeds for closed-loop evaluation; disjoint from :data:`TRAIN_SEEDS`."""
+
+VALIDATION_SEEDS: range = range(5_000, 6_000)
+"""Seeds for closed-loop model selection: inside :data:`TRAIN_SEEDS`, never collected by the
+shipped recipe (docs/results.md, "T's tracker")."""
 
 MAX_SEEDS = 1_000_000
 """Largest number of seeds one selection may expand to."""
