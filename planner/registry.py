@@ -257,9 +257,12 @@ def _tuning_version(settings: dict) -> str:
         parts.append(f"tau={tuning.tau}")
     if "brake" not in settings and tuning.brake_threshold is not None:
         parts.append(f"brake={tuning.brake_threshold}")
-    tuned = f"+tuning({','.join(parts)})" if parts else ""
-    # the default tracker is part of the behaviour (it was PID(T) before)
-    return tuned + ("" if "tracker" in settings else f"+tracker({DEFAULT_TRACKER})")
+    return f"+tuning({','.join(parts)})" if parts else ""
+
+
+def _tracker_version(settings: dict) -> str:
+    """Name the default T-tracker when ``hydranext@settings`` takes it (it was PID(T) before)."""
+    return "" if "tracker" in settings else f"+tracker({DEFAULT_TRACKER})"
 
 
 def policy_version(name: str) -> str:
@@ -270,7 +273,8 @@ def policy_version(name: str) -> str:
 
     Empty for rule-based policies and when no checkpoint exists yet (building the policy then
     fails with the message that says how to train one). ``hydranext`` and its variants add the
-    tuned settings they take from the tuning file when these are not the defaults.
+    tuned settings they take from the tuning file when these are not the defaults, and the
+    default T-tracker when they take it.
     """
     base, settings = parse_policy_name(name)
     if base not in LEARNED_POLICIES:
@@ -289,7 +293,9 @@ def policy_version(name: str) -> str:
     # the calibrated brake threshold and score weights live in the config, not the weights
     model = json.dumps(record.get("model", {}), sort_keys=True).encode()
     version = f"{sha}+model-{hashlib.sha256(model).hexdigest()[:12]}"
-    return version + (_tuning_version(settings) if base == "hydranext" else "")
+    if base != "hydranext":
+        return version
+    return version + _tuning_version(settings) + _tracker_version(settings)
 
 
 def make_policy(name: str) -> Policy:
