@@ -5,6 +5,8 @@
   :meth:`KinematicBicycle.jacobians`), measuring position, heading and speed.
 * :class:`AgentStateEstimator`: other vehicles, whose inputs are unknown, with a constant turn
   rate and speed model (state ``[x, y, yaw, v, yaw_rate]``).
+* :class:`AgentTracks`: one :class:`AgentStateEstimator` per agent identity, started when an
+  agent is first measured and dropped when it is no longer measured (association is given).
 
 Both measure ``[x, y, yaw, v]`` (world frame) with ``H`` = identity on those components; a mask
 drops some of them for one update. The heading residual is wrapped to ``[-pi, pi)`` and the
@@ -14,14 +16,14 @@ estimated yaw is kept in that range.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Hashable, Sequence
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
 from dynamics import KinematicBicycle, VehicleParams
 
-__all__ = ["AgentStateEstimator", "EgoStateEstimator"]
+__all__ = ["AgentStateEstimator", "AgentTracks", "EgoStateEstimator"]
 
 _MEAS_DIM = 4
 _YAW = 2
@@ -423,3 +425,82 @@ class AgentStateEstimator(_EKFEstimator):
         ekf.F, ekf.Q = self.jacobians(ekf.x[:, 0])
         ekf.predict()
         ekf.x[_YAW, 0] = _wrap(ekf.x[_YAW, 0])
+
+
+class AgentTracks:
+    """Track several agents, one :class:`AgentStateEstimator` per identity.
+
+    Association is given (each measurement comes with its agent's key), as from a tracker with
+    identities. An agent measured for the first time starts a track at its measurement; an agent
+    missing from an update loses its track.
+
+    Parameters
+    ----------
+    dt : float
+        The estimators' prediction step [s]; an update ``k`` steps after a track's last one
+        predicts ``k`` times first.
+    **estimator_kwargs
+        Passed to every :class:`AgentStateEstimator` (``accel_std``, ``yaw_accel_std``,
+        ``measurement_std``, ...); validated here, once.
+    """
+
+    def __init__(self, dt: float = 0.1, **estimator_kwargs) -> None:
+        AgentStateEstimator(dt, **estimator_kwargs)  # validate the settings at the boundary
+        self.dt = float(dt)
+        self._kwargs = dict(estimator_kwargs)
+        self._tracks: dict[Hashable, tuple[AgentStateEstimator, float]] = {}
+
+    def __len__(self) -> int:
+        return len(self._tracks)
+
+    def reset(self) -> None:
+        """Forget every track."""
+        self._tracks.clear()
+
+    def update(self, keys: Sequence[Hashable], measurements: np.ndarray, time: float) -> np.ndarray:
+        """Correct the tracks with this step's measurements and return the estimates.
+
+        Parameters
+        ----------
+        keys : sequence of hashable
+            The agent of each measurement row (distinct).
+        measurements : array_like, shape (n, 4)
+            Measured world ``[x, y, yaw, v]`` per agent.
+        time : float
+            Time of the measurements [s]; must not decrease between calls.
+
+        Returns
+        -------
+        ndarray, shape (n, 4)
+            The estimated ``[x, y, yaw, v]`` per row (a new track returns its measurement).
+        """
+        z = np.asarray(measurements, dtype=float)
+        keys = list(keys)
+        if z.ndim != 2 or z.shape[1] != _MEAS_DIM or z.shape[0] != len(keys):
+            raise ValueError(
+                f"measurements must have shape ({len(keys)}, {_MEAS_DIM}), got {z.shape}"
+            )
+        if not np.isfinite(z).all():
+            bad = sorted({int(i) for i in np.flatnonzero(~np.isfinite(z).all(axis=1))})
+            raise ValueError(f"measurements contain NaN or infinity in rows {bad}")
+        if len(set(keys)) != len(keys):
+            raise ValueError("keys must be distinct")
+        time = _real("time", time)
+        tracks: dict[Hashable, tuple[AgentStateEstimator, float]] = {}
+        out = np.empty_like(z)
+        for row, key in enumerate(keys):
+            entry = self._tracks.get(key)
+            if entry is None:
+                est = AgentStateEstimator(self.dt, **self._kwargs)
+                est.reset(z[row])
+            else:
+                est, last = entry
+                if time < last - 1e-9:
+                    raise ValueError(f"time went back from {last} to {time}")
+                for _ in range(max(1, round((time - last) / self.dt))):
+                    est.predict()
+                est.update(z[row])
+            tracks[key] = (est, time)
+            out[row] = est.state[:4]
+        self._tracks = tracks
+        return out

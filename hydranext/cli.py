@@ -61,6 +61,17 @@ def _bench(args: argparse.Namespace) -> int:
 
         planner.main(args.json, args.repeats)
         return 0
+    if args.target == "estimation":
+        from bench import estimation
+        from sim.seeds import VALIDATION_SEEDS, parse_seeds
+
+        try:
+            seeds = parse_seeds(args.seeds) if args.seeds else [VALIDATION_SEEDS[0]]
+        except ValueError as exc:
+            print(f"--seeds: {exc}", file=sys.stderr)
+            return 2
+        estimation.main(args.json, seeds)
+        return 0
     raise AssertionError(f"unhandled bench target {args.target!r}")  # argparse restricts it
 
 
@@ -468,7 +479,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     bench = sub.add_parser("bench", help="benchmarks that print JSON and a table")
-    bench.add_argument("target", choices=["trackers", "planner", "sim"])
+    bench.add_argument("target", choices=["trackers", "planner", "sim", "estimation"])
     bench.add_argument("--json", metavar="PATH", help="also write the JSON results here")
     bench.add_argument("--trackers", help="comma-separated subset (trackers benchmark)")
     bench.add_argument(
@@ -478,6 +489,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="runs per reference (trackers) or episodes per scenario (sim)",
     )
     bench.add_argument("--policies", help="comma-separated policies (sim benchmark)")
+    bench.add_argument(
+        "--seeds", help="episode seeds, e.g. 5000-5002 (estimation benchmark; default 5000)"
+    )
     bench.set_defaults(func=_bench)
 
     ev = sub.add_parser("eval", help="closed-loop evaluation in highway-env")

@@ -24,7 +24,9 @@ A :class:`FaultConfig` names what goes wrong; a :class:`FaultInjector` does it i
   :class:`controllers.estimation.EgoStateEstimator` (kinematic bicycle predicted with the
   control actually applied to the simulator, updated with the noisy measurement; measurement
   noise = the configured sigmas) instead of the raw measurement. It is initialised from the
-  first measurement.
+  first measurement. With ``ekf_agents`` (the default) and noised agents, every other agent is
+  tracked too: one constant-turn-rate EKF per agent (:class:`controllers.estimation.AgentTracks`,
+  association by identity, as a tracker with IDs would give), and the policy sees the estimates.
 
 Every random draw comes from generators seeded from the episode seed (one stream for the noise,
 one for the drops), so the same seed gives the same faults whatever the worker or the machine.
@@ -58,6 +60,18 @@ POLICY_DT = 0.1
 
 SAFE_DELAY_CONTROL = (0.0, 0.0)
 """``(acceleration, wheel_angle)`` applied while the first delayed control is in flight."""
+
+EGO_PROCESS_STD = (0.005, 0.005, 0.001, 0.02)
+"""Per-step process noise of the ego EKF on ``[x, y, yaw, v]``. The bicycle is the simulator's
+own model, so the error falls as this shrinks: on validation seed 5000 (every scenario, the IDM
+policy driving) the RMS error of position / heading / speed is 0.19 m / 0.0094 rad / 0.16 m/s
+with the estimator's generic default (0.05, 0.05, 0.01, 0.1), 0.16 / 0.0039 / 0.077 with this,
+and 0.15 / 0.0035 / 0.067 with (0.002, 0.002, 0.0005, 0.01); this keeps a margin for model
+error."""
+
+AGENT_ACCEL_STD = 2.0
+"""Unknown acceleration of the agent tracks [m/s^2]: of 0.5, 1, 2 and 3 it gave the smallest
+speed error (validation seed 5000, every scenario, the IDM policy driving; position alike)."""
 
 _NOISE_STREAM, _DROP_STREAM = 1, 2
 _MIN_MEASUREMENT_STD = 1e-3  # the EKF needs a positive-definite measurement noise
@@ -96,6 +110,13 @@ class FaultConfig:
         Noise on the heading [rad].
     noise_agents : bool
         Noise the other agents' measured states too.
+    ekf_agents : bool
+        With ``ekf`` and noised agents, track every other agent with its own EKF and show the
+        policy the estimates (otherwise the EKF filters the ego state only).
+    ego_process_std : tuple of 4 floats
+        Per-step process noise of the ego EKF on ``[x, y, yaw, v]`` (:data:`EGO_PROCESS_STD`).
+    agent_accel_std : float
+        Unknown acceleration of the agent tracks [m/s^2] (:data:`AGENT_ACCEL_STD`).
     drop_rate : float
         Probability that an observation is lost, in [0, 1).
     delay_s : float
@@ -118,15 +139,26 @@ class FaultConfig:
     speed_std: float = 0.5
     heading_std: float = 0.02
     noise_agents: bool = True
+    ekf_agents: bool = True
+    ego_process_std: tuple[float, float, float, float] = EGO_PROCESS_STD
+    agent_accel_std: float = AGENT_ACCEL_STD
     drop_rate: float = 0.1
     delay_s: float = 0.1
 
     def __post_init__(self) -> None:
-        for name in ("noise", "drop", "delay", "ekf", "noise_agents"):
+        for name in ("noise", "drop", "delay", "ekf", "noise_agents", "ekf_agents"):
             _flag(name, getattr(self, name))
         for name in ("position_std", "speed_std", "heading_std"):
             if _real(name, getattr(self, name)) < 0:
                 raise ValueError(f"{name} must be non-negative, got {getattr(self, name)!r}")
+        std = self.ego_process_std
+        if not isinstance(std, (tuple, list)) or len(std) != 4:
+            raise ValueError(f"ego_process_std must be 4 numbers, got {std!r}")
+        if any(_real("ego_process_std", v) < 0 for v in std):
+            raise ValueError(f"ego_process_std must be non-negative, got {std!r}")
+        object.__setattr__(self, "ego_process_std", tuple(float(v) for v in std))
+        if _real("agent_accel_std", self.agent_accel_std) <= 0:
+            raise ValueError(f"agent_accel_std must be positive, got {self.agent_accel_std!r}")
         rate = _real("drop_rate", self.drop_rate)
         if not 0.0 <= rate < 1.0:
             raise ValueError(f"drop_rate must lie in [0, 1), got {self.drop_rate!r}")
@@ -197,7 +229,9 @@ class FaultConfig:
 
     def to_dict(self) -> dict:
         """Return the fields and the label (for ``results.json`` and episode records)."""
-        return {"label": self.label, **asdict(self)}
+        record = {"label": self.label, **asdict(self)}
+        record["ego_process_std"] = list(self.ego_process_std)  # as JSON reads it back
+        return record
 
 
 def fault_label(config: FaultConfig | None) -> str:
@@ -294,7 +328,17 @@ class FaultInjector:
             from controllers.estimation import EgoStateEstimator
 
             std = np.maximum(self.sigma, _MIN_MEASUREMENT_STD)
-            self.estimator = EgoStateEstimator(params, self.dt, measurement_std=tuple(std))
+            self.estimator = EgoStateEstimator(
+                params, self.dt, process_std=config.ego_process_std, measurement_std=tuple(std)
+            )
+        self.agent_tracks = None
+        if config.ekf and config.ekf_agents and config.noise and config.noise_agents:
+            from controllers.estimation import AgentTracks
+
+            std = np.maximum(self.sigma, _MIN_MEASUREMENT_STD)
+            self.agent_tracks = AgentTracks(
+                self.dt, accel_std=config.agent_accel_std, measurement_std=tuple(std)
+            )
         self._estimating = False
         self._pending: deque = deque()
         self._last = None
@@ -305,6 +349,8 @@ class FaultInjector:
         self.safe_controls = 0
         self._sq_err = np.zeros(4)
         self._delivered = 0
+        self._agent_sq_err = np.zeros(2)  # position, speed of what the policy saw
+        self._agent_count = 0
 
     # ------------------------------------------------------------------ sensing
     def measure(self, truth: np.ndarray) -> np.ndarray:
@@ -317,6 +363,24 @@ class FaultInjector:
     def measure_agents(self, states: np.ndarray) -> np.ndarray:
         """Return noisy measurements of agent states ``(n, 4)`` (world ``[x, y, yaw, v]``)."""
         return states + self._noise_rng.normal(0.0, self.sigma, size=states.shape)
+
+    def _agent_sensor(self, time: float):
+        """Return the builder's ``agent_sensor``: noisy measurements, tracked if configured."""
+
+        def sense(states: np.ndarray, agents) -> np.ndarray:
+            seen = self.measure_agents(states)
+            if self.agent_tracks is not None:
+                # id() is stable while the agent exists; a vanished agent's track is dropped
+                seen = self.agent_tracks.update([id(a) for a in agents], seen, time)
+            err = seen - states
+            self._agent_sq_err += (
+                float((err[:, :2] ** 2).sum(axis=1).sum()),
+                float((err[:, 3] ** 2).sum()),
+            )
+            self._agent_count += len(states)
+            return seen
+
+        return sense
 
     def observe(
         self, builder: ObservationBuilder, road, ego, route, time: float, step: int
@@ -357,10 +421,10 @@ class FaultInjector:
             state = self.estimator.state
             # the filter keeps yaw in [-pi, pi); stay on the measurement's branch
             state[2] = z[2] + (state[2] - z[2] + math.pi) % (2.0 * math.pi) - math.pi
-        noise = self.measure_agents if cfg.noise and cfg.noise_agents else None
+        sensor = self._agent_sensor(time) if cfg.noise and cfg.noise_agents else None
         since = self.dt if self._last_time is None else time - self._last_time
         observation = builder.build(
-            road, ego, route, time=time, dt=since, ego_state=state, agent_noise=noise
+            road, ego, route, time=time, dt=since, ego_state=state, agent_sensor=sensor
         )
         err = state - truth
         err[2] = (err[2] + math.pi) % (2.0 * math.pi) - math.pi
@@ -407,6 +471,7 @@ class FaultInjector:
     def summary(self) -> dict:
         """Return the counts and the RMS error of the delivered ego states."""
         rms = np.sqrt(self._sq_err / max(self._delivered, 1))
+        agent_rms = np.sqrt(self._agent_sq_err / max(self._agent_count, 1))
         return {
             "setting": self.config.label,
             "steps": self.steps,
@@ -415,4 +480,6 @@ class FaultInjector:
             "ego_position_error_rms": round(float(math.hypot(rms[0], rms[1])), 4),
             "ego_heading_error_rms": round(float(rms[2]), 5),
             "ego_speed_error_rms": round(float(rms[3]), 4),
+            "agent_position_error_rms": round(float(agent_rms[0]), 4),
+            "agent_speed_error_rms": round(float(agent_rms[1]), 4),
         }

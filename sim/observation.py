@@ -206,7 +206,7 @@ class ObservationBuilder:
         dt: float = 0.1,
         *,
         ego_state: np.ndarray | None = None,
-        agent_noise: Callable[[np.ndarray], np.ndarray] | None = None,
+        agent_sensor: Callable[[np.ndarray, list], np.ndarray] | None = None,
     ) -> Observation:
         """Return the tokens of the current road state.
 
@@ -228,10 +228,11 @@ class ObservationBuilder:
             an estimate) instead of its true pose and speed: every ego-frame token, the route
             progress and the speed features use it. The ego's lane (speed limit), its applied
             steering and its identity (excluded from the agents) are still read from ``ego``.
-        agent_noise : callable, optional
-            ``f(states) -> states`` applied to the other agents' world ``[x, y, yaw, v]``
-            (shape ``(n, 4)``) before they are selected and turned into tokens (measurement
-            noise).
+        agent_sensor : callable, optional
+            ``f(states, agents) -> states``: what the policy sees of the other agents, given
+            their true world ``[x, y, yaw, v]`` (shape ``(n, 4)``) and the agents themselves
+            (vehicles, then static objects, one per row, for identities); applied before they
+            are selected and turned into tokens (measurement noise, a tracker).
         """
         if ego_state is None:
             pose = np.array([ego.position[0], ego.position[1], ego.heading], dtype=float)
@@ -251,7 +252,7 @@ class ObservationBuilder:
             if low is not None and value <= low:
                 raise ValueError(f"{name} must be positive, got {value!r}")
 
-        agents, agent_mask, agent_ids = self._agents(road, ego, pose, agent_noise)
+        agents, agent_mask, agent_ids = self._agents(road, ego, pose, agent_sensor)
         lanes, lane_mask, lane_width = self.lane_tokens(road.network, pose)
         route_pts, target, command, limit = self._route(route, ego, pose)
 
@@ -277,7 +278,7 @@ class ObservationBuilder:
         )
 
     # ------------------------------------------------------------------ parts
-    def _agents(self, road, ego, pose, agent_noise=None):
+    def _agents(self, road, ego, pose, agent_sensor=None):
         cfg = self.config
         others = [v for v in road.vehicles if v is not ego] + list(road.objects)
         k = cfg.num_agents
@@ -297,11 +298,11 @@ class ObservationBuilder:
             raw[i, 5] = v.WIDTH
         raw[:, 6] = 0.0
         raw[len(others) - len(road.objects) :, 6] = 1.0
-        if agent_noise is not None:
-            noisy = np.asarray(agent_noise(raw[:, :4].copy()), dtype=float)
-            if noisy.shape != (n, 4):
-                raise ValueError(f"agent_noise must return shape ({n}, 4), got {noisy.shape}")
-            raw[:, :4] = noisy
+        if agent_sensor is not None:
+            seen = np.asarray(agent_sensor(raw[:, :4].copy(), others), dtype=float)
+            if seen.shape != (n, 4):
+                raise ValueError(f"agent_sensor must return shape ({n}, 4), got {seen.shape}")
+            raw[:, :4] = seen
         rel = world_to_ego(raw[:, :2], pose)
         dist2 = (rel * rel).sum(axis=1)
         order = np.argsort(dist2, kind="stable")[:k]

@@ -51,6 +51,33 @@ def test_bench_sim_reports_steps_per_second():
     assert "brake-lead" in sim.format_table(res)
 
 
+def test_bench_estimation_rows_and_errors(tmp_path, monkeypatch, capsys):
+    import functools
+
+    import sim.scenarios
+    from bench import estimation
+
+    monkeypatch.setattr(
+        sim.scenarios, "make_env", functools.partial(sim.scenarios.make_env, time_limit_s=3.0)
+    )
+    out = tmp_path / "estimation.json"
+    res = estimation.main(str(out), [5000], ["hydranext/brake-lead-v0"], show_progress=False)
+    rows = res["rows"]
+    assert list(rows)[:2] == ["raw measurement", "shipped"]
+    assert len(rows) == 2 + len(estimation.EGO_CANDIDATES) + len(estimation.AGENT_CANDIDATES)
+    raw, shipped = rows["raw measurement"], rows["shipped"]
+    # 30 noisy steps: the filters are well below the raw noise on positions
+    assert shipped["ego_position_error_rms"] < 0.5 * raw["ego_position_error_rms"]
+    assert shipped["agent_position_error_rms"] < 0.6 * raw["agent_position_error_rms"]
+    assert json.loads(out.read_text())["rows"] == rows
+    assert "| shipped |" in capsys.readouterr().out
+
+
+def test_bench_estimation_bad_seeds_exit_2(capsys):
+    assert main(["bench", "estimation", "--seeds", "x-y"]) == 2
+    assert "--seeds" in capsys.readouterr().err
+
+
 def test_demo_without_checkpoint_says_how_to_get_one(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("HYDRANEXT_CHECKPOINT", str(tmp_path / "none"))
     assert main(["demo", "--out", str(tmp_path / "demo")]) == 2

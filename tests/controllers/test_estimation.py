@@ -10,7 +10,7 @@ import pytest
 from numpy.testing import assert_allclose
 from scipy.stats import chi2
 
-from controllers.estimation import AgentStateEstimator, EgoStateEstimator
+from controllers.estimation import AgentStateEstimator, AgentTracks, EgoStateEstimator
 from dynamics import KinematicBicycle
 
 DT = 0.1
@@ -218,6 +218,67 @@ def test_agent_jacobian_matches_finite_differences():
     est.reset(x0[:4])
     assert est.state[4] == 0.0  # a 4-vector reset starts with zero yaw rate
     assert est.covariance[4, 4] == pytest.approx(est.initial_yaw_rate_std**2)
+
+
+def test_agent_tracks_follow_each_agent_and_drop_the_vanished():
+    rng = np.random.default_rng(7)
+    sigma = np.array([0.5, 0.5, 0.02, 0.5])
+    tracks = AgentTracks(DT)
+    # two agents on straight lines at different speeds; "b" vanishes at step 100
+    truth = {"a": np.array([0.0, 0.0, 0.0, 10.0]), "b": np.array([0.0, 4.0, 0.0, 20.0])}
+    err = {"a": [], "b": []}
+    raw = []
+    for k in range(150):
+        keys = ["a", "b"] if k < 100 else ["a"]
+        for key in keys:
+            truth[key] = truth[key] + np.array([truth[key][3] * DT, 0.0, 0.0, 0.0])
+        z = np.array([truth[key] + rng.normal(0.0, sigma) for key in keys])
+        est = tracks.update(keys, z, time=k * DT)
+        assert est.shape == (len(keys), 4) and len(tracks) == len(keys)
+        if k == 0:
+            np.testing.assert_allclose(est, z, atol=1e-12)  # a new track returns its measurement
+        if k >= 30:
+            for row, key in enumerate(keys):
+                err[key].append(est[row] - truth[key])
+                raw.append(z[row] - truth[key])
+    raw = np.array(raw)
+    for key in ("a", "b"):
+        e = np.array(err[key])
+        # each track keeps its own agent: errors a fraction of the measurement noise
+        assert np.sqrt((e[:, :2] ** 2).sum(axis=1).mean()) < 0.5 * np.sqrt(
+            (raw[:, :2] ** 2).sum(axis=1).mean()
+        )
+        assert np.sqrt((e[:, 3] ** 2).mean()) < 0.5 * np.sqrt((raw[:, 3] ** 2).mean())
+    # "b" reappearing is a new track (starts at its measurement)
+    again = tracks.update(["a", "b"], np.array([truth["a"], [50.0, 4.0, 0.0, 20.0]]), time=15.0)
+    np.testing.assert_allclose(again[1], [50.0, 4.0, 0.0, 20.0], atol=1e-12)
+
+
+def test_agent_tracks_predict_over_missed_steps():
+    tracks = AgentTracks(DT, accel_std=0.1)
+    x = np.array([0.0, 0.0, 0.0, 10.0])
+    for k in range(20):
+        tracks.update(["a"], (x + [10.0 * DT * k, 0, 0, 0])[None], time=k * DT)
+    # three steps later (two updates missed): the track predicts three steps, then corrects
+    est = tracks.update(["a"], (x + [10.0 * DT * 22, 0, 0, 0])[None], time=22 * DT)
+    assert est[0, 0] == pytest.approx(22.0, abs=1e-6)
+
+
+def test_agent_tracks_reject_bad_input():
+    tracks = AgentTracks(DT)
+    with pytest.raises(ValueError, match="measurements must have shape"):
+        tracks.update(["a"], np.zeros((2, 4)), time=0.0)
+    with pytest.raises(ValueError, match="distinct"):
+        tracks.update(["a", "a"], np.zeros((2, 4)), time=0.0)
+    with pytest.raises(ValueError, match="time"):
+        tracks.update(["a"], np.zeros((1, 4)), time=float("nan"))
+    with pytest.raises(ValueError, match="measurement"):
+        tracks.update(["a"], np.full((1, 4), np.nan), time=0.0)
+    tracks.update(["a"], np.zeros((1, 4)), time=1.0)
+    with pytest.raises(ValueError, match="went back"):
+        tracks.update(["a"], np.zeros((1, 4)), time=0.5)
+    with pytest.raises(ValueError, match="accel_std"):
+        AgentTracks(DT, accel_std=-1.0)
 
 
 # ---------------------------------------------------------------------------- validation

@@ -42,7 +42,7 @@ def short_episodes(monkeypatch):
 class StubBuilder:
     """Stands in for ObservationBuilder: returns what it was asked to build."""
 
-    def build(self, road, ego, route=None, time=0.0, dt=0.1, *, ego_state=None, agent_noise=None):
+    def build(self, road, ego, route=None, time=0.0, dt=0.1, *, ego_state=None, agent_sensor=None):
         return SimpleNamespace(ego_state=np.array(ego_state), time=time, dt=dt)
 
 
@@ -89,6 +89,9 @@ def test_defaults_are_the_issue_values():
         (lambda: FaultConfig(drop_rate=-0.2), "drop_rate.*-0.2"),
         (lambda: FaultConfig(delay=True, delay_s=0.15), "delay_s.*0.15"),
         (lambda: FaultConfig(delay_s=-0.1), "delay_s.*-0.1"),
+        (lambda: FaultConfig(ego_process_std=(0.1, 0.1)), r"ego_process_std.*\(0.1, 0.1\)"),
+        (lambda: FaultConfig(ego_process_std=(0.1, -0.1, 0, 0)), "ego_process_std.*-0.1"),
+        (lambda: FaultConfig(agent_accel_std=0.0), "agent_accel_std.*0.0"),
         (lambda: parse_fault_settings("none,warp"), "'warp'"),
         (lambda: parse_fault_settings(" , "), "empty fault selection"),
         (lambda: parse_fault_settings("noise", ekf="maybe"), "'maybe'"),
@@ -103,6 +106,17 @@ def test_bad_fault_settings_raise_naming_the_value(build, named):
 def test_non_bool_switch_is_a_type_error():
     with pytest.raises(TypeError, match="noise.*'yes'"):
         FaultConfig(noise="yes")
+    with pytest.raises(TypeError, match="ekf_agents.*1"):
+        FaultConfig(ekf_agents=1)
+    with pytest.raises(TypeError, match="ego_process_std.*'a'"):
+        FaultConfig(ego_process_std=(0.1, 0.1, "a", 0))
+
+
+def test_config_record_round_trips_through_json():
+    cfg = FaultConfig.from_name("noise+ekf", ego_process_std=[0.01, 0.01, 0.002, 0.03])
+    assert cfg.ego_process_std == (0.01, 0.01, 0.002, 0.03)
+    record = cfg.to_dict()
+    assert json.loads(json.dumps(record)) == record  # the episode cache compares these
 
 
 def test_parse_settings_expands_the_ekf_only_where_there_is_noise():
@@ -251,6 +265,28 @@ def test_ekf_in_closed_loop_sees_a_smaller_error(short_episodes):
         errors[ekf] = summary["ego_position_error_rms"], summary["ego_speed_error_rms"]
     assert errors[True][0] < 0.6 * errors[False][0]
     assert errors[True][1] < 0.6 * errors[False][1]
+
+
+def test_agent_tracks_in_closed_loop_see_a_smaller_agent_error(short_episodes):
+    errors = {}
+    for name, cfg in {
+        "raw": FaultConfig(noise=True),
+        "ego ekf only": FaultConfig(noise=True, ekf=True, ekf_agents=False),
+        "tracked": FaultConfig(noise=True, ekf=True),
+    }.items():
+        result = run_episode(make_policy("idm"), SCENARIO, SEED, faults=cfg)
+        (summary,) = [e["faults"] for e in result.trace.events if "faults" in e]
+        errors[name] = summary["agent_position_error_rms"], summary["agent_speed_error_rms"]
+    # untracked agents are seen with the raw noise (sqrt(2) * 0.5 m, 0.5 m/s) within 30 %
+    for name in ("raw", "ego ekf only"):
+        assert errors[name][0] == pytest.approx(math.hypot(0.5, 0.5), rel=0.3)
+        assert errors[name][1] == pytest.approx(0.5, rel=0.3)
+    # 30 steps, tracks start at their first measurement: the position error is well below the
+    # raw noise (0.28 against 0.68 m measured). Not the speed: in the first seconds of this
+    # scenario the traffic brakes harder than the tracks' 2 m/s^2 of unknown acceleration and
+    # their speed lags (0.63 against 0.47 m/s measured; 0.36 against 0.50 over the whole
+    # episode). Constant-speed tracks are checked in tests/controllers/test_estimation.py.
+    assert errors["tracked"][0] < 0.6 * errors["raw"][0]
 
 
 # ----------------------------------------------------------------------------- wiring
