@@ -169,6 +169,16 @@ class PIDTracker(Tracker):
         self.turn.reset()
         self.speed.reset()
 
+    def desired_speed(self, waypoints: np.ndarray) -> float:
+        """TCP's desired speed: the mean waypoint spacing over ``waypoint_spacing`` [m/s]."""
+        spacing = np.linalg.norm(np.diff(np.asarray(waypoints, dtype=float), axis=0), axis=1)
+        return float(spacing.mean() / self.config.waypoint_spacing)
+
+    def brakes(self, desired_speed: float, speed: float) -> bool:
+        """TCP's brake rule: the plan is nearly stopped, or much slower than the car."""
+        c = self.config
+        return desired_speed < c.brake_speed or speed / max(desired_speed, 1e-6) > c.brake_ratio
+
     def control_from_waypoints(self, waypoints: np.ndarray, speed: float) -> Control:
         """Return TCP's control tuple for ego-frame waypoints (x forward, y right), 0.5 s apart.
 
@@ -189,8 +199,7 @@ class PIDTracker(Tracker):
             raise ValueError(f"speed must be a number, got {speed!r}")
         if not math.isfinite(speed):
             raise ValueError(f"speed must be finite, got {speed!r}")
-        spacing = np.linalg.norm(np.diff(waypoints, axis=0), axis=1)
-        desired_speed = float(spacing.mean() / c.waypoint_spacing)
+        desired_speed = self.desired_speed(waypoints)
         midpoints = np.linalg.norm(0.5 * (waypoints[1:] + waypoints[:-1]), axis=1)
         aim = waypoints[int(np.argmin(np.abs(midpoints - c.aim_distance)))]
         angle = math.atan2(aim[1], aim[0]) / (math.pi / 2)
@@ -199,7 +208,7 @@ class PIDTracker(Tracker):
         pid_steer = float(np.clip(self.turn.step(angle), -1.0, 1.0))
         wheel = pid_steer * c.full_steer_wheel_angle
         steer = float(np.clip(wheel / self.actuation.wheel_angle_budget(speed), -1.0, 1.0))
-        brake = desired_speed < c.brake_speed or speed / max(desired_speed, 1e-6) > c.brake_ratio
+        brake = self.brakes(desired_speed, speed)
         delta = float(np.clip(desired_speed - speed, 0.0, c.clip_delta))
         throttle = float(np.clip(self.speed.step(delta), 0.0, c.max_throttle))
         if brake:

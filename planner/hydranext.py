@@ -260,6 +260,11 @@ class HydraNeXtPolicy(ProposalSampling, ModelPolicy):
         What turns T into its candidate control: the paper's TCP waypoint PID, or a tracker
         from :mod:`controllers` fed T as a world-frame reference (an extension; the candidate
         keeps the key ``"pid"`` in the refinement).
+    t_brake : {"tracker", "tcp"}
+        How T's candidate votes to brake when another tracker than the PID tracks T: as that
+        tracker's control tuple says (``"tracker"``: a request nearer full braking than
+        coasting), or also whenever TCP's rule on T says so (``"tcp"``: T's mean speed under
+        0.4 m/s or the car more than 10 % faster than it), as PID(T) votes.
 
     Attributes
     ----------
@@ -285,8 +290,12 @@ class HydraNeXtPolicy(ProposalSampling, ModelPolicy):
         proposal_source: str = "dp",
         brake_threshold: float | None = None,
         trajectory_tracker: str = "pid",
+        t_brake: str = "tracker",
     ) -> None:
         super().__init__(checkpoint, model)
+        if t_brake not in T_BRAKE_RULES:
+            raise ValueError(f"t_brake must be one of {T_BRAKE_RULES}, got {t_brake!r}")
+        self.t_brake = t_brake
         if trajectory_tracker not in TRAJECTORY_TRACKERS:
             raise ValueError(
                 f"trajectory_tracker must be one of {TRAJECTORY_TRACKERS}, "
@@ -454,6 +463,9 @@ class HydraNeXtPolicy(ProposalSampling, ModelPolicy):
         )
         if "fallback" in info:
             raise RuntimeError(info["fallback"])
+        if self.t_brake == "tcp" and not control.brake:
+            if self.pid.brakes(self.pid.desired_speed(traj), speed):  # as PID(T) reads T
+                return Control(1, 0.0, control.steer)
         return control
 
     def _finish(self, record: StepRecord, info: dict) -> PolicyOutput:
@@ -496,6 +508,9 @@ class DiffusionTrajectoryPolicy(HydraNeXtPolicy):
 
 TRACKER_POLICY_NAMES = {"lqr": "traj+lqr", "mpc-osqp": "traj+mpc"}
 TRAJECTORY_TRACKERS = ("pid", "lqr", "mpc-osqp")
+
+T_BRAKE_RULES = ("tracker", "tcp")
+"""How T's candidate votes to brake under another tracker than the PID (``t_brake``)."""
 """What :class:`HydraNeXtPolicy` may turn T into its candidate control with."""
 
 

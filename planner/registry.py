@@ -129,12 +129,15 @@ VARIANT_KEYS: dict[str, Callable[[str], object]] = {
     "brake": _probability,
     "ckpt": _checkpoint_dir,
     "tracker": _one_of("pid", "lqr", "mpc"),
+    "tbrake": _one_of("tracker", "tcp"),
 }
 """Settings a ``hydranext@key=value,...`` variant may change (ablations): brake votes, number of
 proposals, diffusion sampler and its steps, matching distance, where proposals come from
 (``dp``: the diffusion policy, ``ctrl``: the control decoder's top-N tuples), pi_ctrl's brake
 probability threshold, what tracks T for its candidate (``tracker=pid``, the paper's; ``lqr``
-or ``mpc``: the OSQP MPC), and the checkpoint directory (``ckpt=checkpoints/freq-2-2``: relative to
+or ``mpc``: the OSQP MPC), how T's candidate votes to brake under such a tracker (``tbrake=
+tracker``, its control tuple; ``tcp``: also by TCP's brake rule on T, as PID(T) votes), and the
+checkpoint directory (``ckpt=checkpoints/freq-2-2``: relative to
 the working directory, without commas; its weights' SHA-256 is the variant's
 :func:`policy_version`, so cached episodes of another checkpoint are recomputed). ``tau`` and
 ``brake`` default to the tuning file (:mod:`planner.tuning`), ``ckpt`` to
@@ -240,6 +243,7 @@ def _variant(settings: dict) -> Policy:
         proposal_source=settings.get("proposals", "dp"),
         brake_threshold=settings.get("brake", tuning.brake_threshold),
         trajectory_tracker=_TRACKER_NAMES[settings.get("tracker", DEFAULT_TRACKER)],
+        t_brake=settings.get("tbrake", "tracker"),
     )
 
 

@@ -240,3 +240,28 @@ def test_mpc_failure_uses_the_tracker_fallback(checkpoint, scene, monkeypatch):
     policy.reset(context)
     out = policy.act(observation, context)
     assert "stop" in out.info["fallback"]
+
+
+@pytest.mark.parametrize("plan_speed", [8.5, 10.0, 12.0])
+def test_tcp_brake_rule_on_the_tracked_t_candidate(checkpoint, plan_speed):
+    """t_brake="tcp": T's LQR candidate also brakes when TCP's rule on T says so."""
+    from types import SimpleNamespace
+
+    observation = SimpleNamespace(ego_state=np.array([0.0, 0.0, 0.0, 10.0]))
+    traj = np.column_stack([plan_speed * 0.5 * np.arange(1, 7), np.zeros(6)])
+    by_rule = {}
+    for rule in ("tracker", "tcp"):
+        policy = HydraNeXtPolicy(checkpoint, trajectory_tracker="lqr", t_brake=rule)
+        by_rule[rule] = policy._track_t(traj, observation, 10.0)
+    slower = 10.0 / plan_speed > 1.1  # TCP's brake ratio
+    assert by_rule["tracker"].brake == 0  # a gentle slow-down is not nearer full braking
+    if slower:
+        assert by_rule["tcp"].brake == 1 and by_rule["tcp"].throttle == 0.0
+        assert by_rule["tcp"].steer == by_rule["tracker"].steer
+    else:
+        assert by_rule["tcp"] == by_rule["tracker"]
+
+
+def test_unknown_t_brake_rule_is_named(checkpoint):
+    with pytest.raises(ValueError, match="t_brake.*'sometimes'"):
+        HydraNeXtPolicy(checkpoint, trajectory_tracker="lqr", t_brake="sometimes")

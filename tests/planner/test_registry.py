@@ -23,6 +23,10 @@ def test_variant_settings_reach_the_planner(monkeypatch):
     assert make_policy("hydranext@tracker=pid").trajectory_tracker == "pid"  # the paper's
     assert make_policy("hydranext@tracker=mpc").trajectory_tracker == "mpc-osqp"
     assert make_policy("hydranext@tracker=lqr").trajectory_tracker == "lqr"
+    assert policy.t_brake == "tracker"
+    assert make_policy("hydranext@tbrake=tcp").t_brake == "tcp"
+    with pytest.raises(ValueError, match="tbrake"):
+        parse_policy_name("hydranext@tbrake=never")
 
 
 def test_the_t_candidate_can_be_tracked_by_mpc(monkeypatch):
