@@ -370,8 +370,9 @@ class FaultInjector:
         def sense(states: np.ndarray, agents) -> np.ndarray:
             seen = self.measure_agents(states)
             if self.agent_tracks is not None:
-                # id() is stable while the agent exists; a vanished agent's track is dropped
-                seen = self.agent_tracks.update([id(a) for a in agents], seen, time)
+                # keyed by the objects (identity): the tracks keep them alive, so a new agent
+                # never inherits a vanished one's track
+                seen = self.agent_tracks.update(list(agents), seen, time)
             err = seen - states
             self._agent_sq_err += (
                 float((err[:, :2] ** 2).sum(axis=1).sum()),
