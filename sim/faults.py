@@ -63,15 +63,16 @@ SAFE_DELAY_CONTROL = (0.0, 0.0)
 
 EGO_PROCESS_STD = (0.005, 0.005, 0.001, 0.02)
 """Per-step process noise of the ego EKF on ``[x, y, yaw, v]``. The bicycle is the simulator's
-own model, so the error falls as this shrinks: on validation seed 5000 (every scenario, the IDM
-policy driving) the RMS error of position / heading / speed is 0.19 m / 0.0094 rad / 0.16 m/s
-with the estimator's generic default (0.05, 0.05, 0.01, 0.1), 0.16 / 0.0039 / 0.077 with this,
-and 0.15 / 0.0035 / 0.067 with (0.002, 0.002, 0.0005, 0.01); this keeps a margin for model
-error."""
+own model, so the error falls as this shrinks (``hydranext bench estimation``: validation seed
+5000, every scenario, the IDM reference driving): RMS position / heading / speed error 0.19 m /
+0.0094 rad / 0.16 m/s with the estimator's generic default (0.05, 0.05, 0.01, 0.1), 0.16 /
+0.0039 / 0.077 with this, 0.15 / 0.0035 / 0.067 with (0.002, 0.002, 0.0005, 0.01); this keeps a
+margin for model error."""
 
 AGENT_ACCEL_STD = 2.0
-"""Unknown acceleration of the agent tracks [m/s^2]: of 0.5, 1, 2 and 3 it gave the smallest
-speed error (validation seed 5000, every scenario, the IDM policy driving; position alike)."""
+"""Unknown acceleration of the agent tracks [m/s^2]: of 0.5, 1, 2, 3 and 5 it gives the
+smallest agent speed error (0.29 m/s against 0.51 raw) and position error (0.30 m against 0.70)
+in ``hydranext bench estimation``."""
 
 _NOISE_STREAM, _DROP_STREAM = 1, 2
 _MIN_MEASUREMENT_STD = 1e-3  # the EKF needs a positive-definite measurement noise
