@@ -23,7 +23,7 @@ from sim.runner import run_episode
 from sim.scenarios import GROUPS
 from sim.seeds import EVAL_SEEDS
 
-STAGES = ("encoder", "pi_traj", "pi_ctrl", "pi_dp", "pid", "refine")
+STAGES = ("encoder", "pi_traj", "pi_ctrl", "pi_dp", "pid", "refine", "guard")
 
 
 class _Timed(Policy):

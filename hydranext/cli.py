@@ -291,7 +291,7 @@ def _heads(args: argparse.Namespace) -> int:
 
 
 DEMO_POLICIES = "expert,traj+pid,ctrl,dp-rand,hydranext"
-FULL_TABLE_EXTRA = ("hydranext@tracker=pid",)
+FULL_TABLE_EXTRA = ("hydranext@tracker=pid,guard=off",)
 """Rows of ``eval --full`` beyond the named policies: the paper's exact PID(T) candidate."""
 
 

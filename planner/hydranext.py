@@ -47,6 +47,7 @@ from learned.model import HydraModel
 from learned.pi_dp import SAMPLERS, decode_actions
 from learned.policies import SAFE_CONTROL, LearnedPolicy, observation_batch
 from learned.schema import TRAJ_DT, TRAJ_STEPS
+from planner.guard import GuardConfig, guard_control
 from planner.policy import EpisodeContext, PolicyOutput
 from planner.refinement import (
     POLICY_HZ,
@@ -265,6 +266,11 @@ class HydraNeXtPolicy(ProposalSampling, ModelPolicy):
         tracker's control tuple says (``"tracker"``: a request nearer full braking than
         coasting), or also whenever TCP's rule on T says so (``"tcp"``: T's mean speed under
         0.4 m/s or the car more than 10 % faster than it), as PID(T) votes.
+    guard : bool
+        Check the final control with :mod:`planner.guard` (an extension): brake when holding it
+        for a second hits an agent extrapolated at its observed velocity and braking would not.
+    guard_config : planner.guard.GuardConfig, optional
+        The guard's horizon and margin.
 
     Attributes
     ----------
@@ -291,8 +297,16 @@ class HydraNeXtPolicy(ProposalSampling, ModelPolicy):
         brake_threshold: float | None = None,
         trajectory_tracker: str = "pid",
         t_brake: str = "tracker",
+        guard: bool = False,
+        guard_config: GuardConfig | None = None,
     ) -> None:
         super().__init__(checkpoint, model)
+        if not isinstance(guard, bool):
+            raise ValueError(f"guard must be a bool, got {guard!r}")
+        if guard_config is not None and not isinstance(guard_config, GuardConfig):
+            raise ValueError(f"guard_config must be a GuardConfig, got {guard_config!r}")
+        self.guard = guard
+        self.guard_config = guard_config or GuardConfig()
         if t_brake not in T_BRAKE_RULES:
             raise ValueError(f"t_brake must be one of {T_BRAKE_RULES}, got {t_brake!r}")
         self.t_brake = t_brake
@@ -445,13 +459,44 @@ class HydraNeXtPolicy(ProposalSampling, ModelPolicy):
                 record.refinement = result
                 record.control = result.control
                 info.update(result.to_info())
-                return self._finish(record, info)
+                return self._finish(self._guarded(record, observation, speed, info), info)
         if pid is not None:
             fallbacks.append(f"using {t_name}")
             record.control = pid
+            record = self._guarded(record, observation, speed, info)
         else:
             fallbacks.append("safe brake")
         return self._finish(record, info)
+
+    def _guarded(
+        self, record: StepRecord, observation: Observation, speed: float, info: dict
+    ) -> StepRecord:
+        """Apply the collision guard to ``record.control`` when it is on (reason in ``info``)."""
+        if not self.guard:
+            return record
+        from planner.refinement import default_models
+
+        actuation, bicycle = default_models()
+        start = time.perf_counter()
+        try:
+            control, reason = guard_control(
+                record.control,
+                observation.agents,
+                observation.agent_mask,
+                speed,
+                self.guard_config,
+                actuation,
+                bicycle,
+            )
+        except Exception as exc:  # noqa: BLE001 - the guard must never end an episode
+            record.fallbacks.append(f"guard failed: {type(exc).__name__}: {exc}")
+            return record
+        finally:
+            record.timings_ms["guard"] = 1e3 * (time.perf_counter() - start)
+        if reason is not None:
+            info["guard"] = reason
+            record.control = control
+        return record
 
     def _track_t(self, traj: np.ndarray, observation: Observation, speed: float) -> Control:
         """T's candidate control: PID(T), or the configured tracker's first control."""

@@ -130,14 +130,16 @@ VARIANT_KEYS: dict[str, Callable[[str], object]] = {
     "ckpt": _checkpoint_dir,
     "tracker": _one_of("pid", "lqr", "mpc"),
     "tbrake": _one_of("tracker", "tcp"),
+    "guard": _one_of("on", "off"),
 }
 """Settings a ``hydranext@key=value,...`` variant may change (ablations): brake votes, number of
 proposals, diffusion sampler and its steps, matching distance, where proposals come from
 (``dp``: the diffusion policy, ``ctrl``: the control decoder's top-N tuples), pi_ctrl's brake
 probability threshold, what tracks T for its candidate (``tracker=pid``, the paper's; ``lqr``
 or ``mpc``: the OSQP MPC), how T's candidate votes to brake under such a tracker (``tbrake=
-tracker``, its control tuple; ``tcp``: also by TCP's brake rule on T, as PID(T) votes), and the
-checkpoint directory (``ckpt=checkpoints/freq-2-2``: relative to
+tracker``, its control tuple; ``tcp``: also by TCP's brake rule on T, as PID(T) votes), the
+collision guard on the final control (``guard=on``, :mod:`planner.guard`), and the checkpoint
+directory (``ckpt=checkpoints/freq-2-2``: relative to
 the working directory, without commas; its weights' SHA-256 is the variant's
 :func:`policy_version`, so cached episodes of another checkpoint are recomputed). ``tau`` and
 ``brake`` default to the tuning file (:mod:`planner.tuning`), ``ckpt`` to
@@ -217,6 +219,16 @@ The LQR tracker follows T's curvature at every speed. Chosen on closed-loop vali
 """
 
 
+DEFAULT_GUARD = "on"
+"""Whether ``hydranext`` runs the collision guard (:mod:`planner.guard`) unless ``@guard=`` says.
+
+Not in the paper (``hydranext@tracker=pid,guard=off`` is the paper's system to the letter). On
+the validation seeds 5000-5007 (88 episodes, not the evaluation range) it turned two failures
+into successes and no success into a failure (89.7 DS / 80.7 % against 88.4 / 78.4 %):
+docs/results.md, "The collision guard".
+"""
+
+
 def _variant(settings: dict) -> Policy:
     """Build ``hydranext`` with the tuning file's tau and brake threshold, ``settings`` first."""
     from planner.hydranext import HydraNeXtPolicy
@@ -244,6 +256,7 @@ def _variant(settings: dict) -> Policy:
         brake_threshold=settings.get("brake", tuning.brake_threshold),
         trajectory_tracker=_TRACKER_NAMES[settings.get("tracker", DEFAULT_TRACKER)],
         t_brake=settings.get("tbrake", "tracker"),
+        guard=settings.get("guard", DEFAULT_GUARD) == "on",
     )
 
 
@@ -265,8 +278,14 @@ def _tuning_version(settings: dict) -> str:
 
 
 def _tracker_version(settings: dict) -> str:
-    """Name the default T-tracker when ``hydranext@settings`` takes it (it was PID(T) before)."""
-    return "" if "tracker" in settings else f"+tracker({DEFAULT_TRACKER})"
+    """Name the default T-tracker and guard when ``hydranext@settings`` takes them.
+
+    Both defaults changed after episodes had been cached under the old ones (PID(T), no guard).
+    """
+    version = "" if "tracker" in settings else f"+tracker({DEFAULT_TRACKER})"
+    if "guard" not in settings and DEFAULT_GUARD == "on":
+        version += "+guard(on)"
+    return version
 
 
 def policy_version(name: str) -> str:

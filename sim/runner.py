@@ -104,6 +104,8 @@ def run_episode(
             planning_ms.append(1e3 * (time.perf_counter() - start))
             if "fallback" in out.info:
                 events.append({"step": step, "fallback": out.info["fallback"]})
+            if "guard" in out.info:
+                events.append({"step": step, "guard": out.info["guard"]})
             if injector is not None:
                 out = injector.command(out, step)
                 events.extend(injector.pop_events())

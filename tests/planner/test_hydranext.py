@@ -10,6 +10,7 @@ import torch
 
 import sim.scenarios
 from controllers.mpc_common import SolveResult
+from dynamics import Control
 from learned.collect import CollectConfig, collect
 from learned.train import TrainConfig, train
 from planner.hydranext import (
@@ -265,3 +266,39 @@ def test_tcp_brake_rule_on_the_tracked_t_candidate(checkpoint, plan_speed):
 def test_unknown_t_brake_rule_is_named(checkpoint):
     with pytest.raises(ValueError, match="t_brake.*'sometimes'"):
         HydraNeXtPolicy(checkpoint, trajectory_tracker="lqr", t_brake="sometimes")
+
+
+def test_guard_brake_is_applied_and_recorded(checkpoint, short_episodes, monkeypatch):
+    """guard=True: the guard's brake replaces the control and lands in the episode trace."""
+    import planner.hydranext as hn
+
+    torch.set_num_threads(1)
+
+    def always_brake(control, *args):
+        return Control(1, 0.0, control.steer), "guard: test"
+
+    monkeypatch.setattr(hn, "guard_control", always_brake)
+    result = run_episode(HydraNeXtPolicy(checkpoint, guard=True), SCENARIO, 100_000)
+    assert (result.trace.controls[:, 0] == 1.0).all()
+    assert [e["guard"] for e in result.trace.events if "guard" in e] == ["guard: test"] * len(
+        result.trace.controls
+    )
+    with pytest.raises(ValueError, match="guard must be a bool"):
+        HydraNeXtPolicy(checkpoint, guard="yes")
+
+
+def test_failing_guard_keeps_the_control_and_says_so(checkpoint, scene, monkeypatch):
+    import planner.hydranext as hn
+
+    def broken(*args):
+        raise RuntimeError("boom")
+
+    observation, context = scene
+    plain = HydraNeXtPolicy(checkpoint)
+    plain.reset(context)
+    expected = plain.act(observation, context).control
+    monkeypatch.setattr(hn, "guard_control", broken)
+    policy = HydraNeXtPolicy(checkpoint, guard=True)
+    policy.reset(context)
+    out = policy.act(observation, context)
+    assert out.control == expected and "guard failed: RuntimeError: boom" in out.info["fallback"]

@@ -27,6 +27,10 @@ def test_variant_settings_reach_the_planner(monkeypatch):
     assert make_policy("hydranext@tbrake=tcp").t_brake == "tcp"
     with pytest.raises(ValueError, match="tbrake"):
         parse_policy_name("hydranext@tbrake=never")
+    assert policy.guard is True  # planner.registry.DEFAULT_GUARD
+    assert make_policy("hydranext@guard=off").guard is False
+    with pytest.raises(ValueError, match="guard"):
+        parse_policy_name("hydranext@guard=maybe")
 
 
 def test_the_t_candidate_can_be_tracked_by_mpc(monkeypatch):
@@ -56,9 +60,11 @@ def test_learned_policies_are_versioned_by_the_checkpoint(monkeypatch):
     sha = json.loads((DEFAULT_CHECKPOINT / "config.json").read_text())["weights_sha256"]
     version = policy_version("traj+pid")
     assert version.startswith(sha + "+model-")
-    # hydranext adds its default tracker, which changed; naming the tracker drops it
-    assert policy_version("hydranext@tau=1") == version + "+tracker(lqr)"
-    assert policy_version("hydranext@tau=1,tracker=pid") == version
+    # hydranext adds its default tracker and guard, which changed; naming them drops them
+    assert policy_version("hydranext@tau=1") == version + "+tracker(lqr)+guard(on)"
+    assert policy_version("hydranext@tau=1,tracker=pid") == version + "+guard(on)"
+    assert policy_version("hydranext@tau=1,tracker=pid,guard=off") == version
+    assert policy_version("hydranext@guard=on,tracker=lqr") == version
     assert policy_version("expert") == ""
 
 

@@ -125,13 +125,13 @@ def test_policy_version_follows_the_tuning(tmp_path, monkeypatch):
     sha = json.loads((DEFAULT_CHECKPOINT / "config.json").read_text())["weights_sha256"]
     base = policy_version("traj+pid")  # the checkpoint's hashes
     assert base.startswith(sha)
-    tracker = "+tracker(lqr)"  # hydranext's default T-tracker is part of its version
+    tracker = "+tracker(lqr)+guard(on)"  # hydranext's default T-tracker and guard are too
     assert policy_version("hydranext") == base + tracker  # shipped tuning adds nothing
     monkeypatch.setenv(TUNING_ENV, _file(tmp_path, {"tau": 3, "brake_threshold": 0.45}))
     assert policy_version("hydranext") == base + "+tuning(tau=3,brake=0.45)" + tracker
     assert policy_version("hydranext@tau=1") == base + "+tuning(brake=0.45)" + tracker
     assert policy_version("hydranext@tau=1,brake=0.5") == base + tracker
-    assert policy_version("hydranext@tau=1,brake=0.5,tracker=pid") == base
+    assert policy_version("hydranext@tau=1,brake=0.5,tracker=pid,guard=off") == base
     assert policy_version("traj+pid") == base
 
 

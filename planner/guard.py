@@ -1,0 +1,200 @@
+"""A collision guard on the planner's final control: brake when holding it hits someone soon.
+
+Not part of the paper's method (an extension, off in ``hydranext@guard=off``). The final
+control tuple is held for ``horizon_s`` through the same bicycle and actuation map the
+refinement rolls its candidates through, and so is a full brake with the same steer; the other
+agents keep their observed velocity (constant-velocity boxes from their tokens). If the held
+control overlaps an agent's box within the horizon and braking would not hit anyone as soon,
+the guard replaces the control by the brake. An agent that would hit the ego however it brakes
+(from behind) is no reason to brake.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from dynamics import ActuationMap, Control, KinematicBicycle, VehicleParams
+from sim.observation import AGENT_FEATURES
+
+_X, _Y, _COS, _SIN, _VX, _VY, _LEN, _WID = (
+    AGENT_FEATURES.index(name)
+    for name in ("x", "y", "cos_yaw", "sin_yaw", "vx", "vy", "length", "width")
+)
+
+
+@dataclass(frozen=True)
+class GuardConfig:
+    """Settings of :func:`guard_control`.
+
+    Parameters
+    ----------
+    horizon_s : float
+        How long the control is held and the agents extrapolated [s].
+    dt : float
+        Rollout step [s] (the policy period).
+    margin_m : float
+        Added to the ego's half length and half width [m].
+
+    Raises
+    ------
+    ValueError
+        For a non-positive horizon or step, a step longer than the horizon, or a negative
+        margin; the message names the value.
+    """
+
+    horizon_s: float = 1.0
+    dt: float = 0.1
+    margin_m: float = 0.2
+
+    def __post_init__(self) -> None:
+        for name in ("horizon_s", "dt", "margin_m"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ValueError(f"{name} must be a number, got {value!r}")
+            if not np.isfinite(value) or value < 0 or (value == 0 and name != "margin_m"):
+                raise ValueError(f"{name} must be positive and finite, got {value!r}")
+        if self.dt > self.horizon_s:
+            raise ValueError(f"dt ({self.dt}) must not exceed horizon_s ({self.horizon_s})")
+
+    @property
+    def steps(self) -> int:
+        """Rollout steps."""
+        return max(1, round(self.horizon_s / self.dt))
+
+
+def _axes(yaw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return unit vectors along and across headings ``yaw`` (shape (..., 2) each)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.stack([c, s], -1), np.stack([-s, c], -1)
+
+
+def boxes_overlap(
+    center_a: np.ndarray,
+    yaw_a: np.ndarray,
+    half_a: np.ndarray,
+    center_b: np.ndarray,
+    yaw_b: np.ndarray,
+    half_b: np.ndarray,
+) -> np.ndarray:
+    """Return whether oriented rectangles overlap (separating-axis test), broadcasting.
+
+    Parameters
+    ----------
+    center_a, center_b : ndarray, shape (..., 2)
+        Centres.
+    yaw_a, yaw_b : ndarray, shape (...)
+        Headings of the long axes [rad].
+    half_a, half_b : ndarray, shape (..., 2)
+        Half length and half width.
+
+    Returns
+    -------
+    ndarray of bool, shape (...)
+    """
+    d = np.asarray(center_b, dtype=float) - np.asarray(center_a, dtype=float)
+    axes_a = (
+        np.stack([np.cos(yaw_a), np.sin(yaw_a)], -1),
+        np.stack([-np.sin(yaw_a), np.cos(yaw_a)], -1),
+    )
+    axes_b = (
+        np.stack([np.cos(yaw_b), np.sin(yaw_b)], -1),
+        np.stack([-np.sin(yaw_b), np.cos(yaw_b)], -1),
+    )
+    half_a = np.asarray(half_a, dtype=float)
+    half_b = np.asarray(half_b, dtype=float)
+    separated = np.zeros(np.broadcast_shapes(d.shape[:-1], np.shape(yaw_a), np.shape(yaw_b)), bool)
+    for axis in (*axes_a, *axes_b):
+        reach_a = half_a[..., 0] * np.abs((axes_a[0] * axis).sum(-1)) + half_a[..., 1] * np.abs(
+            (axes_a[1] * axis).sum(-1)
+        )
+        reach_b = half_b[..., 0] * np.abs((axes_b[0] * axis).sum(-1)) + half_b[..., 1] * np.abs(
+            (axes_b[1] * axis).sum(-1)
+        )
+        separated |= np.abs((d * axis).sum(-1)) > reach_a + reach_b
+    return ~separated
+
+
+def first_collision(
+    ego_states: np.ndarray,
+    agents: np.ndarray,
+    agent_mask: np.ndarray,
+    params: VehicleParams,
+    config: GuardConfig,
+) -> tuple[int | None, int | None]:
+    """Return the first rollout step at which the ego's box overlaps an agent's, and the agent.
+
+    Parameters
+    ----------
+    ego_states : ndarray, shape (T+1, 4)
+        Ego-frame ``[x, y, yaw, v]`` from t = 0 (step 0 is not checked).
+    agents : ndarray, shape (K, F)
+        Agent tokens (:data:`sim.observation.AGENT_FEATURES`), ego frame at t = 0.
+    agent_mask : ndarray of bool, shape (K,)
+    params : dynamics.VehicleParams
+        The ego's size.
+    config : GuardConfig
+
+    Returns
+    -------
+    (int or None, int or None)
+        The step (1 .. T) and the agent's row, or ``(None, None)``.
+    """
+    tokens = np.asarray(agents, dtype=float)[np.asarray(agent_mask, dtype=bool)]
+    rows = np.flatnonzero(agent_mask)
+    if tokens.size == 0:
+        return None, None
+    steps = ego_states.shape[0] - 1
+    t = config.dt * np.arange(1, steps + 1)
+    centers = tokens[None, :, [_X, _Y]] + t[:, None, None] * tokens[None, :, [_VX, _VY]]
+    yaw_b = np.arctan2(tokens[:, _SIN], tokens[:, _COS])[None, :]
+    half_b = 0.5 * tokens[None, :, [_LEN, _WID]]
+    ego = ego_states[1:]
+    half_a = np.array([0.5 * params.length + config.margin_m, 0.5 * params.width + config.margin_m])
+    hit = boxes_overlap(ego[:, None, :2], ego[:, None, 2], half_a, centers, yaw_b, half_b)
+    if not hit.any():
+        return None, None
+    step, agent = np.argwhere(hit)[0]
+    return int(step) + 1, int(rows[agent])
+
+
+def guard_control(
+    control: Control,
+    agents: np.ndarray,
+    agent_mask: np.ndarray,
+    speed: float,
+    config: GuardConfig,
+    actuation: ActuationMap,
+    model: KinematicBicycle,
+) -> tuple[Control, str | None]:
+    """Return the control to apply and, when the guard brakes, why.
+
+    Parameters
+    ----------
+    control : Control
+        The planner's final control tuple.
+    agents, agent_mask
+        The observation's agent tokens and mask (ego frame).
+    speed : float
+        Current speed [m/s].
+    config : GuardConfig
+    actuation, model
+        The actuation map and bicycle the refinement rolls through.
+    """
+    from planner.refinement import rollout_batch
+
+    if control.brake:
+        return control, None
+    go = np.tile(np.array(control.as_array(), dtype=float), (1, config.steps, 1))
+    stop = np.tile(np.array([1.0, 0.0, control.steer]), (1, config.steps, 1))
+    go_states, stop_states = rollout_batch([go, stop], speed, actuation, model)
+    params = model.params
+    hit_go, agent = first_collision(go_states[0], agents, agent_mask, params, config)
+    if hit_go is None:
+        return control, None
+    hit_stop, _ = first_collision(stop_states[0], agents, agent_mask, params, config)
+    if hit_stop is not None and hit_stop <= hit_go:
+        return control, None
+    reason = f"guard: holding the control hits agent {agent} in {hit_go * config.dt:.1f} s; braking"
+    return Control(1, 0.0, control.steer), reason

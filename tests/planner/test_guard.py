@@ -1,0 +1,133 @@
+"""The collision guard (planner/guard.py): box overlap, first collision, when it brakes."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from dynamics import Control
+from planner.guard import GuardConfig, boxes_overlap, first_collision, guard_control
+from planner.refinement import default_models
+from sim.observation import AGENT_FEATURES
+
+ACTUATION, BICYCLE = default_models()
+
+
+def corners(center, yaw, half):
+    c, s = math.cos(yaw), math.sin(yaw)
+    along, across = np.array([c, s]) * half[0], np.array([-s, c]) * half[1]
+    return [center + a * along + b * across for a, b in ((1, 1), (1, -1), (-1, -1), (-1, 1))]
+
+
+def segments_cross(p1, p2, q1, q2):
+    def orient(a, b, c):
+        return np.sign((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]))
+
+    return orient(p1, p2, q1) != orient(p1, p2, q2) and orient(q1, q2, p1) != orient(q1, q2, p2)
+
+
+def inside(point, poly):
+    signs = [
+        np.sign((b[0] - a[0]) * (point[1] - a[1]) - (b[1] - a[1]) * (point[0] - a[0]))
+        for a, b in zip(poly, poly[1:] + poly[:1], strict=True)
+    ]
+    return all(s >= 0 for s in signs) or all(s <= 0 for s in signs)
+
+
+def polygons_overlap(a, b):
+    """Independent reference: edges cross, or one polygon holds a vertex of the other."""
+    for p1, p2 in zip(a, a[1:] + a[:1], strict=True):
+        for q1, q2 in zip(b, b[1:] + b[:1], strict=True):
+            if segments_cross(p1, p2, q1, q2):
+                return True
+    return inside(a[0], b) or inside(b[0], a)
+
+
+def test_box_overlap_matches_a_polygon_reference():
+    rng = np.random.default_rng(0)
+    n = 400
+    ca, cb = rng.uniform(-4, 4, (n, 2)), rng.uniform(-4, 4, (n, 2))
+    ya, yb = rng.uniform(-math.pi, math.pi, n), rng.uniform(-math.pi, math.pi, n)
+    ha, hb = rng.uniform(0.3, 3, (n, 2)), rng.uniform(0.3, 3, (n, 2))
+    got = boxes_overlap(ca, ya, ha, cb, yb, hb)
+    want = [
+        polygons_overlap(corners(ca[i], ya[i], ha[i]), corners(cb[i], yb[i], hb[i]))
+        for i in range(n)
+    ]
+    assert got.tolist() == want
+    assert 0.2 < np.mean(want) < 0.8  # both outcomes are exercised
+
+
+def agent_row(x, y, vx=0.0, vy=0.0, yaw=0.0, length=5.0, width=2.0):
+    row = np.zeros(len(AGENT_FEATURES))
+    values = {"x": x, "y": y, "cos_yaw": math.cos(yaw), "sin_yaw": math.sin(yaw), "vx": vx}
+    values.update({"vy": vy, "length": length, "width": width})
+    for name, value in values.items():
+        row[AGENT_FEATURES.index(name)] = value
+    return row
+
+
+def straight_states(speed, steps=10, dt=0.1):
+    t = dt * np.arange(steps + 1)
+    return np.column_stack([speed * t, 0 * t, 0 * t, speed + 0 * t])
+
+
+def test_first_collision_with_a_stopped_car_ahead():
+    cfg = GuardConfig()
+    ego = straight_states(10.0)
+    # bumpers meet when the gap of 10 - 5 - 2 * 0.2 = 4.6 m is closed: after 0.46 s, step 5
+    step, agent = first_collision(
+        ego, agent_row(10.0, 0.0)[None], np.array([True]), BICYCLE.params, cfg
+    )
+    assert (step, agent) == (5, 0)
+    far = first_collision(ego, agent_row(30.0, 0.0)[None], np.array([True]), BICYCLE.params, cfg)
+    assert far == (None, None)
+    masked = first_collision(
+        ego, agent_row(10.0, 0.0)[None], np.array([False]), BICYCLE.params, cfg
+    )
+    assert masked == (None, None)
+    # a neighbour in the next lane (3.5 m over) is never hit
+    beside = first_collision(
+        ego, agent_row(5.0, 3.5, vx=8.0)[None], np.array([True]), BICYCLE.params, cfg
+    )
+    assert beside == (None, None)
+
+
+def test_guard_brakes_for_a_stopped_car_and_not_for_one_from_behind():
+    cfg = GuardConfig()
+    cruise = Control(0, 0.5, 0.0)
+    ahead = agent_row(9.0, 0.0)[None]
+    control, reason = guard_control(cruise, ahead, np.array([True]), 10.0, cfg, ACTUATION, BICYCLE)
+    assert control == Control(1, 0.0, 0.0) and "agent 0" in reason
+    # a fast car closing from behind hits as soon or sooner when the ego brakes: no brake
+    behind = agent_row(-7.0, 0.0, vx=25.0)[None]
+    control, reason = guard_control(cruise, behind, np.array([True]), 10.0, cfg, ACTUATION, BICYCLE)
+    assert control == cruise and reason is None
+    # nothing near: the control passes unchanged; a braking control is never touched
+    empty = np.zeros((1, len(AGENT_FEATURES)))
+    assert guard_control(cruise, empty, np.array([False]), 10.0, cfg, ACTUATION, BICYCLE) == (
+        cruise,
+        None,
+    )
+    braking = Control(1, 0.0, 0.1)
+    assert guard_control(braking, ahead, np.array([True]), 10.0, cfg, ACTUATION, BICYCLE) == (
+        braking,
+        None,
+    )
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "named"),
+    [
+        ({"horizon_s": 0.0}, "horizon_s"),
+        ({"dt": -0.1}, "dt"),
+        ({"margin_m": float("nan")}, "margin_m"),
+        ({"horizon_s": 0.05}, "dt"),
+        ({"horizon_s": "1"}, "horizon_s"),
+    ],
+)
+def test_bad_guard_config_names_the_value(kwargs, named):
+    with pytest.raises(ValueError, match=named):
+        GuardConfig(**kwargs)
