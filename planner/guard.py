@@ -159,6 +159,29 @@ def first_collision(
     return int(step) + 1, int(rows[agent])
 
 
+def reachable(
+    agents: np.ndarray,
+    agent_mask: np.ndarray,
+    speed: float,
+    params: VehicleParams,
+    config: GuardConfig,
+) -> np.ndarray:
+    """Return the mask of agents the ego could touch within the horizon (a cheap bound).
+
+    An agent is dropped when its distance exceeds what both can cover in ``horizon_s`` (the
+    ego at most at ``speed + max_accel * horizon_s``) plus both half diagonals and the margin.
+    """
+    tokens = np.asarray(agents, dtype=float)
+    mask = np.asarray(agent_mask, dtype=bool).copy()
+    horizon = config.steps * config.dt
+    ego_reach = (abs(speed) + params.max_accel * horizon) * horizon
+    ego_half = np.hypot(0.5 * params.length, 0.5 * params.width) + config.margin_m
+    agent_reach = np.hypot(tokens[:, _VX], tokens[:, _VY]) * horizon
+    agent_half = 0.5 * np.hypot(tokens[:, _LEN], tokens[:, _WID])
+    distance = np.hypot(tokens[:, _X], tokens[:, _Y])
+    return mask & (distance <= ego_reach + agent_reach + ego_half + agent_half)
+
+
 def guard_control(
     control: Control,
     agents: np.ndarray,
@@ -186,14 +209,18 @@ def guard_control(
 
     if control.brake:
         return control, None
-    go = np.tile(np.array(control.as_array(), dtype=float), (1, config.steps, 1))
-    stop = np.tile(np.array([1.0, 0.0, control.steer]), (1, config.steps, 1))
-    go_states, stop_states = rollout_batch([go, stop], speed, actuation, model)
     params = model.params
-    hit_go, agent = first_collision(go_states[0], agents, agent_mask, params, config)
+    mask = reachable(agents, agent_mask, speed, params, config)
+    if not mask.any():
+        return control, None
+    go = np.tile(np.array(control.as_array(), dtype=float), (1, config.steps, 1))
+    (go_states,) = rollout_batch([go], speed, actuation, model)
+    hit_go, agent = first_collision(go_states[0], agents, mask, params, config)
     if hit_go is None:
         return control, None
-    hit_stop, _ = first_collision(stop_states[0], agents, agent_mask, params, config)
+    stop = np.tile(np.array([1.0, 0.0, control.steer]), (1, config.steps, 1))
+    (stop_states,) = rollout_batch([stop], speed, actuation, model)
+    hit_stop, _ = first_collision(stop_states[0], agents, mask, params, config)
     if hit_stop is not None and hit_stop <= hit_go:
         return control, None
     reason = f"guard: holding the control hits agent {agent} in {hit_go * config.dt:.1f} s; braking"

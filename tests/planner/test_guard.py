@@ -131,3 +131,30 @@ def test_guard_brakes_for_a_stopped_car_and_not_for_one_from_behind():
 def test_bad_guard_config_names_the_value(kwargs, named):
     with pytest.raises(ValueError, match=named):
         GuardConfig(**kwargs)
+
+
+def test_reachable_drops_only_agents_out_of_reach():
+    from planner.guard import reachable
+
+    cfg = GuardConfig()
+    rows = np.stack(
+        [
+            agent_row(40.0, 0.0),  # 10 m/s + 5 m/s^2 for 1 s covers 15 m: out of reach
+            agent_row(18.0, 0.0),  # within 15 m + both half diagonals
+            agent_row(60.0, 0.0, vx=-40.0),  # oncoming at 40 m/s: in reach
+            agent_row(5.0, 0.0),  # near, but masked
+        ]
+    )
+    mask = reachable(rows, np.array([True, True, True, False]), 10.0, BICYCLE.params, cfg)
+    assert mask.tolist() == [False, True, True, False]
+    # the bound never drops an agent the full check hits: random scenes, 10 m/s, 1 s
+    rng = np.random.default_rng(3)
+    ego = straight_states(10.0)
+    hits = 0
+    for _ in range(300):
+        row = agent_row(*rng.uniform(-30, 30, 2), *rng.uniform(-15, 15, 2), rng.uniform(-3, 3))
+        hit, _ = first_collision(ego, row[None], np.array([True]), BICYCLE.params, cfg)
+        if hit is not None:
+            hits += 1
+            assert reachable(row[None], np.array([True]), 10.0, BICYCLE.params, cfg)[0]
+    assert hits >= 10
