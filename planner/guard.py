@@ -11,6 +11,7 @@ the guard replaces the control by the brake. An agent that would hit the ego how
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -152,11 +153,24 @@ def first_collision(
     half_b = 0.5 * tokens[None, :, [_LEN, _WID]]
     ego = ego_states[1:]
     half_a = np.array([0.5 * params.length + config.margin_m, 0.5 * params.width + config.margin_m])
-    hit = boxes_overlap(ego[:, None, :2], ego[:, None, 2], half_a, centers, yaw_b, half_b)
+    # only pairs whose circumscribed circles meet can overlap: the SAT runs on those alone
+    gap = ego[:, None, :2] - centers
+    reach = np.hypot(*half_a) + np.hypot(half_b[..., 0], half_b[..., 1])
+    steps_k, agents_k = np.nonzero((gap * gap).sum(-1) <= reach * reach)  # time-major order
+    if steps_k.size == 0:
+        return None, None
+    hit = boxes_overlap(
+        ego[steps_k, :2],
+        ego[steps_k, 2],
+        half_a,
+        centers[steps_k, agents_k],
+        yaw_b[0, agents_k],
+        half_b[0, agents_k],
+    )
     if not hit.any():
         return None, None
-    step, agent = np.argwhere(hit)[0]
-    return int(step) + 1, int(rows[agent])
+    first = int(np.flatnonzero(hit)[0])
+    return int(steps_k[first]) + 1, int(rows[agents_k[first]])
 
 
 def reachable(
@@ -182,6 +196,61 @@ def reachable(
     return mask & (distance <= ego_reach + agent_reach + ego_half + agent_half)
 
 
+def hold_rollout(
+    control: Control,
+    speed: float,
+    steps: int,
+    actuation: ActuationMap,
+    model: KinematicBicycle,
+    dt: float = 0.1,
+) -> np.ndarray:
+    """Roll one control tuple held for ``steps`` from the ego-frame origin, in plain floats.
+
+    The same arithmetic as :func:`planner.refinement.rollout_batch` (the actuation map per
+    step, the bicycle's Euler step; tests check equality), without numpy's per-call overhead on
+    a batch of one: about a tenth of the time.
+
+    Returns
+    -------
+    ndarray, shape (steps + 1, 4)
+        Ego-frame ``[x, y, yaw, v]`` from t = 0.
+    """
+    if model.integrator != "euler":
+        raise ValueError(f"hold_rollout integrates with Euler, the model uses {model.integrator!r}")
+    a, p = actuation, model.params
+    braking = control.brake > 0.5
+    drive = control.throttle * a.max_throttle_accel
+    limit = a.vehicle.max_accel
+    x = y = yaw = 0.0
+    v = float(speed)
+    out = np.empty((steps + 1, 4))
+    out[0] = (x, y, yaw, v)
+    for k in range(steps):
+        fade = min(max(v / a.stop_speed, -1.0), 1.0)
+        if braking:
+            accel = -a.brake_decel * fade
+        else:
+            accel = drive - (a.rolling_decel * fade + a.drag_coeff * v * abs(v))
+        accel = min(max(accel, -limit), limit)
+        wheel = control.steer * min(
+            a.vehicle.max_wheel_angle, math.atan2(a.lateral_accel_ref * a.vehicle.wheelbase, v * v)
+        )
+        if v > p.max_speed:
+            accel = min(accel, p.max_speed - v)
+        elif v < p.min_speed:
+            accel = max(accel, p.min_speed - v)
+        beta = math.atan(p.lr_ratio * math.tan(wheel))
+        heading = yaw + beta
+        x, y, yaw, v = (
+            x + dt * v * math.cos(heading),
+            y + dt * v * math.sin(heading),
+            yaw + dt * v * math.sin(beta) / p.rear_to_cg,
+            v + dt * accel,
+        )
+        out[k + 1] = (x, y, yaw, v)
+    return out
+
+
 def guard_control(
     control: Control,
     agents: np.ndarray,
@@ -205,22 +274,19 @@ def guard_control(
     actuation, model
         The actuation map and bicycle the refinement rolls through.
     """
-    from planner.refinement import rollout_batch
-
     if control.brake:
         return control, None
     params = model.params
     mask = reachable(agents, agent_mask, speed, params, config)
     if not mask.any():
         return control, None
-    go = np.tile(np.array(control.as_array(), dtype=float), (1, config.steps, 1))
-    (go_states,) = rollout_batch([go], speed, actuation, model)
-    hit_go, agent = first_collision(go_states[0], agents, mask, params, config)
+    go_states = hold_rollout(control, speed, config.steps, actuation, model, config.dt)
+    hit_go, agent = first_collision(go_states, agents, mask, params, config)
     if hit_go is None:
         return control, None
-    stop = np.tile(np.array([1.0, 0.0, control.steer]), (1, config.steps, 1))
-    (stop_states,) = rollout_batch([stop], speed, actuation, model)
-    hit_stop, _ = first_collision(stop_states[0], agents, mask, params, config)
+    stop = Control(1, 0.0, control.steer)
+    stop_states = hold_rollout(stop, speed, config.steps, actuation, model, config.dt)
+    hit_stop, _ = first_collision(stop_states, agents, mask, params, config)
     if hit_stop is not None and hit_stop <= hit_go:
         return control, None
     reason = f"guard: holding the control hits agent {agent} in {hit_go * config.dt:.1f} s; braking"

@@ -158,3 +158,60 @@ def test_reachable_drops_only_agents_out_of_reach():
             hits += 1
             assert reachable(row[None], np.array([True]), 10.0, BICYCLE.params, cfg)[0]
     assert hits >= 10
+
+
+def test_first_collision_equals_the_check_of_every_pair():
+    """The circle pre-filter changes nothing: same step and agent as SAT on all pairs."""
+    cfg = GuardConfig()
+    rng = np.random.default_rng(5)
+    half_ego = np.array([0.5 * BICYCLE.params.length, 0.5 * BICYCLE.params.width]) + cfg.margin_m
+    seen = 0
+    for _ in range(200):
+        k = 6
+        rows = np.stack(
+            [
+                agent_row(*rng.uniform(-25, 25, 2), *rng.uniform(-12, 12, 2), rng.uniform(-3, 3))
+                for _ in range(k)
+            ]
+        )
+        mask = rng.random(k) < 0.8
+        yaw_rate = rng.uniform(-0.3, 0.3)
+        t = 0.1 * np.arange(11)
+        ego = np.column_stack([10 * t, 0.5 * yaw_rate * 10 * t**2, yaw_rate * t, 10 + 0 * t])
+        got = first_collision(ego, rows, mask, BICYCLE.params, cfg)
+        tok = rows[mask]
+        centers = tok[None, :, :2] + t[1:, None, None] * tok[None, :, 4:6]
+        hit = boxes_overlap(
+            ego[1:, None, :2],
+            ego[1:, None, 2],
+            half_ego,
+            centers,
+            np.arctan2(tok[:, 3], tok[:, 2])[None],
+            0.5 * tok[None, :, 6:8],
+        )
+        if hit.any():
+            step, agent = np.argwhere(hit)[0]
+            want = (int(step) + 1, int(np.flatnonzero(mask)[agent]))
+            seen += 1
+        else:
+            want = (None, None)
+        assert got == want
+    assert seen >= 20
+
+
+@pytest.mark.parametrize("speed", [0.0, 0.3, 4.0, 12.0, 31.0])
+def test_hold_rollout_equals_the_refinement_rollout(speed):
+    from planner.guard import hold_rollout
+    from planner.refinement import rollout_batch
+
+    rng = np.random.default_rng(int(speed * 10))
+    for _ in range(20):
+        control = Control(
+            int(rng.random() < 0.3), float(rng.uniform(0, 1)), float(rng.uniform(-1, 1))
+        )
+        if control.brake:
+            control = Control(1, 0.0, control.steer)
+        seq = np.tile(np.array(control.as_array()), (1, 10, 1))
+        (want,) = rollout_batch([seq], speed, ACTUATION, BICYCLE)
+        got = hold_rollout(control, speed, 10, ACTUATION, BICYCLE)
+        np.testing.assert_allclose(got, want[0], rtol=0, atol=1e-12)
