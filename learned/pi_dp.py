@@ -166,6 +166,47 @@ class DiffusionPolicyConfig:
         raise ValueError(f"scheduler kind must be one of {SAMPLERS}, got {kind!r}")
 
 
+def _deterministic_ddim(sched: DDIMScheduler, eta: float) -> list[tuple] | None:
+    """Per-step coefficients of diffusers' ``DDIMScheduler.step`` for eta = 0, or None.
+
+    The step's arithmetic on the scheduler's own 0-dim tensors, computed once per timestep
+    schedule instead of at every call (the call's Python overhead was about a tenth of a
+    planning step); ``sample`` then applies ``prev = sqrt(a_prev) * x0 + direction * eps`` with
+    ``x0 = (x - sqrt(1 - a_t) * eps) / sqrt(a_t)``, the same operations in the same order, so
+    the samples are bit-identical (tested). None where that shortcut does not hold (eta > 0,
+    another prediction type, thresholding).
+    """
+    cfg = sched.config
+    if eta != 0 or cfg.prediction_type != "epsilon" or cfg.thresholding:
+        return None
+    key = (tuple(int(t) for t in sched.timesteps), sched.num_inference_steps)
+    cached = getattr(sched, "_hydranext_ddim", None)
+    if cached is not None and cached[0] == key:
+        return cached[1]
+    clip = cfg.clip_sample_range if cfg.clip_sample else None
+    coefficients = []
+    for timestep in sched.timesteps:
+        prev_timestep = timestep - cfg.num_train_timesteps // sched.num_inference_steps
+        alpha_prod_t = sched.alphas_cumprod[timestep]
+        alpha_prod_t_prev = (
+            sched.alphas_cumprod[prev_timestep] if prev_timestep >= 0 else sched.final_alpha_cumprod
+        )
+        beta_prod_t = 1 - alpha_prod_t
+        variance = sched._get_variance(timestep, prev_timestep)
+        std_dev_t = eta * variance ** (0.5)
+        coefficients.append(
+            (
+                beta_prod_t ** (0.5),
+                alpha_prod_t ** (0.5),
+                alpha_prod_t_prev ** (0.5),
+                (1 - alpha_prod_t_prev - std_dev_t**2) ** (0.5),
+                clip,
+            )
+        )
+    sched._hydranext_ddim = (key, coefficients)
+    return coefficients
+
+
 def encode_actions(ctrl_seq: Tensor) -> Tensor:
     """Control tuples (..., 3) = (brake, throttle, steer) -> actions (..., 2).
 
@@ -418,10 +459,18 @@ class DiffusionPolicy(nn.Module):
         # the conditions of all denoising steps at once
         offset, shifts = self._conditions(sched.timesteps.to(x.device), ego_token)
         step_kwargs = {"eta": c.ddim_eta} if c.sampler == "ddim" else {}
+        fast = _deterministic_ddim(sched, c.ddim_eta) if c.sampler == "ddim" else None
         for i, t in enumerate(sched.timesteps):
             step = slice(i, i + 1)
             out = self._denoise(x, offset[:, step], [s[:, step] for s in shifts], kvs, bias)
-            x = sched.step(out, t, x, generator=generator, **step_kwargs).prev_sample
+            if fast is None:
+                x = sched.step(out, t, x, generator=generator, **step_kwargs).prev_sample
+                continue
+            sqrt_beta, sqrt_alpha, sqrt_alpha_prev, direction, clip = fast[i]
+            original = (x - sqrt_beta * out) / sqrt_alpha
+            if clip is not None:
+                original = original.clamp(-clip, clip)
+            x = sqrt_alpha_prev * original + direction * out
         if c.clip_sample:
             x = x.clamp(-1.0, 1.0)
         return x

@@ -85,7 +85,7 @@ def tiny_ctrl() -> ControlDecoder:
 
 def tiny_dp(**kw) -> DiffusionPolicy:
     torch.manual_seed(3)
-    cfg = DiffusionPolicyConfig(d_model=D, heads=2, layers=1, inference_steps=5, **kw)
+    cfg = DiffusionPolicyConfig(d_model=D, heads=2, layers=1, **{"inference_steps": 5, **kw})
     return DiffusionPolicy(cfg).eval()
 
 
@@ -464,6 +464,29 @@ def test_dp_samplers_run_within_clip_range(sampler):
     assert torch.isfinite(x).all() and x.abs().max() <= 1.0
     torch.testing.assert_close(x, y, rtol=0, atol=0)  # DDPM step noise comes from the generator
     assert len(dp.sampler.timesteps) == 5
+
+
+@pytest.mark.parametrize("clip", [True, False])
+@pytest.mark.parametrize("steps", [5, 10, 20])
+def test_ddim_shortcut_is_bit_identical_to_diffusers_step(monkeypatch, clip, steps):
+    """The precomputed eta = 0 DDIM coefficients give exactly diffusers' samples."""
+    import learned.pi_dp as pi_dp
+
+    dp = tiny_dp(sampler="ddim", inference_steps=steps, clip_sample=clip)
+    tokens, pad, ego = random_scene()
+    with torch.inference_mode():
+        fast = dp.sample(tokens, pad, ego, 5, torch.Generator().manual_seed(3))
+        assert pi_dp._deterministic_ddim(dp.sampler, 0.0) is not None
+        monkeypatch.setattr(pi_dp, "_deterministic_ddim", lambda sched, eta: None)
+        reference = dp.sample(tokens, pad, ego, 5, torch.Generator().manual_seed(3))
+    assert torch.equal(fast, reference)
+
+
+def test_ddim_shortcut_declines_where_it_does_not_hold():
+    from learned.pi_dp import _deterministic_ddim
+
+    dp = tiny_dp(sampler="ddim")
+    assert _deterministic_ddim(dp.sampler, 0.5) is None  # eta > 0 draws noise
 
 
 def test_dp_proposals_are_batched_consistently():
