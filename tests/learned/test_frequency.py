@@ -161,7 +161,7 @@ def test_shipped_checkpoint_drives_as_before(scene, monkeypatch):
     )
     sha = json.loads((DEFAULT_CHECKPOINT / "config.json").read_text())["weights_sha256"]
     named_version = policy_version(f"hydranext@ckpt={DEFAULT_CHECKPOINT}")
-    assert named_version == policy_version("traj+pid") + "+tracker(lqr)"
+    assert named_version == policy_version("traj+pid") + "+tracker(lqr)+guard(on)"
     assert policy_version("traj+pid").startswith(sha + "+model-")
 
 
