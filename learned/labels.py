@@ -85,6 +85,7 @@ from numbers import Real
 import numpy as np
 import torch
 
+from dynamics.geometry import boxes_overlap
 from learned.schema import FUTURE_STEPS, POLICY_DT, TRAJ_DT, TRAJ_STEPS
 from learned.speed_labels import speed_limit_labels
 from learned.vocabulary import anchor_headings
@@ -408,28 +409,6 @@ class _Segments:
 # ------------------------------------------------------------------------------ collisions
 
 
-def _boxes_overlap(
-    dx: torch.Tensor,
-    dy: torch.Tensor,
-    c1: torch.Tensor,
-    s1: torch.Tensor,
-    l1: float,
-    w1: float,
-    c2: torch.Tensor,
-    s2: torch.Tensor,
-    l2: torch.Tensor,
-    w2: torch.Tensor,
-) -> torch.Tensor:
-    """Separating-axis test of oriented boxes (half extents ``l``, ``w``; ``d = c2 - c1``)."""
-    cd = (c1 * c2 + s1 * s2).abs_()  # |cos(yaw2 - yaw1)|
-    sd = (s1 * c2 - c1 * s2).abs_()  # |sin(yaw2 - yaw1)|
-    ok = (dx * c1 + dy * s1).abs_() < l1 + l2 * cd + w2 * sd
-    ok &= (dy * c1 - dx * s1).abs_() < w1 + l2 * sd + w2 * cd
-    ok &= (dx * c2 + dy * s2).abs_() < l2 + l1 * cd + w1 * sd
-    ok &= (dy * c2 - dx * s2).abs_() < w2 + l1 * sd + w1 * cd
-    return ok
-
-
 def _collisions(anc: _Anchors, ch: dict[str, torch.Tensor]) -> torch.Tensor:
     """Collision flags (Sc, V) of one chunk of samples."""
     fut, valid = ch["agent_future"], ch["agent_valid"]  # (Sc, K, 30, 3), (Sc, K, 30)
@@ -481,7 +460,7 @@ def _collisions(anc: _Anchors, ch: dict[str, torch.Tensor]) -> torch.Tensor:
         yaw = ag[..., 2].reshape(-1).index_select(0, sel)
         vi = v.index_select(0, ci)
         ri = rows.index_select(0, i.index_select(0, ci))
-        overlap = _boxes_overlap(
+        overlap = boxes_overlap(
             dx.view(-1).index_select(0, sel),
             dy.view(-1).index_select(0, sel),
             anc.block_cos[b].index_select(0, vi),

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dynamics import ActuationMap, Control, KinematicBicycle, VehicleParams
+from dynamics.geometry import boxes_overlap
 from sim.observation import AGENT_FEATURES
 
 _X, _Y, _COS, _SIN, _VX, _VY, _LEN, _WID = (
@@ -65,58 +66,6 @@ class GuardConfig:
         return max(1, round(self.horizon_s / self.dt))
 
 
-def _axes(yaw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Return unit vectors along and across headings ``yaw`` (shape (..., 2) each)."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.stack([c, s], -1), np.stack([-s, c], -1)
-
-
-def boxes_overlap(
-    center_a: np.ndarray,
-    yaw_a: np.ndarray,
-    half_a: np.ndarray,
-    center_b: np.ndarray,
-    yaw_b: np.ndarray,
-    half_b: np.ndarray,
-) -> np.ndarray:
-    """Return whether oriented rectangles overlap (separating-axis test), broadcasting.
-
-    Parameters
-    ----------
-    center_a, center_b : ndarray, shape (..., 2)
-        Centres.
-    yaw_a, yaw_b : ndarray, shape (...)
-        Headings of the long axes [rad].
-    half_a, half_b : ndarray, shape (..., 2)
-        Half length and half width.
-
-    Returns
-    -------
-    ndarray of bool, shape (...)
-    """
-    d = np.asarray(center_b, dtype=float) - np.asarray(center_a, dtype=float)
-    axes_a = (
-        np.stack([np.cos(yaw_a), np.sin(yaw_a)], -1),
-        np.stack([-np.sin(yaw_a), np.cos(yaw_a)], -1),
-    )
-    axes_b = (
-        np.stack([np.cos(yaw_b), np.sin(yaw_b)], -1),
-        np.stack([-np.sin(yaw_b), np.cos(yaw_b)], -1),
-    )
-    half_a = np.asarray(half_a, dtype=float)
-    half_b = np.asarray(half_b, dtype=float)
-    separated = np.zeros(np.broadcast_shapes(d.shape[:-1], np.shape(yaw_a), np.shape(yaw_b)), bool)
-    for axis in (*axes_a, *axes_b):
-        reach_a = half_a[..., 0] * np.abs((axes_a[0] * axis).sum(-1)) + half_a[..., 1] * np.abs(
-            (axes_a[1] * axis).sum(-1)
-        )
-        reach_b = half_b[..., 0] * np.abs((axes_b[0] * axis).sum(-1)) + half_b[..., 1] * np.abs(
-            (axes_b[1] * axis).sum(-1)
-        )
-        separated |= np.abs((d * axis).sum(-1)) > reach_a + reach_b
-    return ~separated
-
-
 def first_collision(
     ego_states: np.ndarray,
     agents: np.ndarray,
@@ -149,23 +98,28 @@ def first_collision(
     steps = ego_states.shape[0] - 1
     t = config.dt * np.arange(1, steps + 1)
     centers = tokens[None, :, [_X, _Y]] + t[:, None, None] * tokens[None, :, [_VX, _VY]]
-    yaw_b = np.arctan2(tokens[:, _SIN], tokens[:, _COS])[None, :]
-    half_b = 0.5 * tokens[None, :, [_LEN, _WID]]
+    half_b = 0.5 * tokens[:, [_LEN, _WID]]
     ego = ego_states[1:]
     half_a = np.array([0.5 * params.length + config.margin_m, 0.5 * params.width + config.margin_m])
     # only pairs whose circumscribed circles meet can overlap: the SAT runs on those alone
-    gap = ego[:, None, :2] - centers
-    reach = np.hypot(*half_a) + np.hypot(half_b[..., 0], half_b[..., 1])
+    gap = centers - ego[:, None, :2]
+    reach = np.hypot(*half_a) + np.hypot(half_b[:, 0], half_b[:, 1])
     steps_k, agents_k = np.nonzero((gap * gap).sum(-1) <= reach * reach)  # time-major order
     if steps_k.size == 0:
         return None, None
+    d = gap[steps_k, agents_k]
+    yaw = ego[steps_k, 2]
     hit = boxes_overlap(
-        ego[steps_k, :2],
-        ego[steps_k, 2],
-        half_a,
-        centers[steps_k, agents_k],
-        yaw_b[0, agents_k],
-        half_b[0, agents_k],
+        d[:, 0],
+        d[:, 1],
+        np.cos(yaw),
+        np.sin(yaw),
+        half_a[0],
+        half_a[1],
+        tokens[agents_k, _COS],
+        tokens[agents_k, _SIN],
+        half_b[agents_k, 0],
+        half_b[agents_k, 1],
     )
     if not hit.any():
         return None, None

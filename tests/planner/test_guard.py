@@ -8,11 +8,29 @@ import numpy as np
 import pytest
 
 from dynamics import Control
-from planner.guard import GuardConfig, boxes_overlap, first_collision, guard_control
+from dynamics.geometry import boxes_overlap
+from planner.guard import GuardConfig, first_collision, guard_control
 from planner.refinement import default_models
 from sim.observation import AGENT_FEATURES
 
 ACTUATION, BICYCLE = default_models()
+
+
+def overlap(center_a, yaw_a, half_a, center_b, yaw_b, half_b, xp=np):
+    """boxes_overlap from centres, headings and half extents (broadcasting)."""
+    d = center_b - center_a
+    return boxes_overlap(
+        d[..., 0],
+        d[..., 1],
+        xp.cos(yaw_a),
+        xp.sin(yaw_a),
+        half_a[..., 0],
+        half_a[..., 1],
+        xp.cos(yaw_b),
+        xp.sin(yaw_b),
+        half_b[..., 0],
+        half_b[..., 1],
+    )
 
 
 def corners(center, yaw, half):
@@ -51,13 +69,18 @@ def test_box_overlap_matches_a_polygon_reference():
     ca, cb = rng.uniform(-4, 4, (n, 2)), rng.uniform(-4, 4, (n, 2))
     ya, yb = rng.uniform(-math.pi, math.pi, n), rng.uniform(-math.pi, math.pi, n)
     ha, hb = rng.uniform(0.3, 3, (n, 2)), rng.uniform(0.3, 3, (n, 2))
-    got = boxes_overlap(ca, ya, ha, cb, yb, hb)
+    got = overlap(ca, ya, ha, cb, yb, hb)
     want = [
         polygons_overlap(corners(ca[i], ya[i], ha[i]), corners(cb[i], yb[i], hb[i]))
         for i in range(n)
     ]
     assert got.tolist() == want
     assert 0.2 < np.mean(want) < 0.8  # both outcomes are exercised
+    # the same function on torch tensors (the collision labels call it so)
+    import torch
+
+    as_t = [torch.as_tensor(a) for a in (ca, ya, ha, cb, yb, hb)]
+    assert overlap(*as_t, xp=torch).tolist() == want
 
 
 def agent_row(x, y, vx=0.0, vy=0.0, yaw=0.0, length=5.0, width=2.0):
@@ -181,7 +204,7 @@ def test_first_collision_equals_the_check_of_every_pair():
         got = first_collision(ego, rows, mask, BICYCLE.params, cfg)
         tok = rows[mask]
         centers = tok[None, :, :2] + t[1:, None, None] * tok[None, :, 4:6]
-        hit = boxes_overlap(
+        hit = overlap(
             ego[1:, None, :2],
             ego[1:, None, 2],
             half_ego,
