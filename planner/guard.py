@@ -55,7 +55,9 @@ class GuardConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 raise ValueError(f"{name} must be a number, got {value!r}")
-            if not np.isfinite(value) or value < 0 or (value == 0 and name != "margin_m"):
+            if name == "margin_m" and not (np.isfinite(value) and value >= 0):
+                raise ValueError(f"margin_m must be finite and non-negative, got {value!r}")
+            if name != "margin_m" and not (np.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be positive and finite, got {value!r}")
         if self.dt > self.horizon_s:
             raise ValueError(f"dt ({self.dt}) must not exceed horizon_s ({self.horizon_s})")

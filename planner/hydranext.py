@@ -553,10 +553,10 @@ class DiffusionTrajectoryPolicy(HydraNeXtPolicy):
 
 TRACKER_POLICY_NAMES = {"lqr": "traj+lqr", "mpc-osqp": "traj+mpc"}
 TRAJECTORY_TRACKERS = ("pid", "lqr", "mpc-osqp")
+"""What :class:`HydraNeXtPolicy` may turn T into its candidate control with."""
 
 T_BRAKE_RULES = ("tracker", "tcp")
 """How T's candidate votes to brake under another tracker than the PID (``t_brake``)."""
-"""What :class:`HydraNeXtPolicy` may turn T into its candidate control with."""
 
 
 def track_reference(

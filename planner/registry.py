@@ -277,7 +277,7 @@ def _tuning_version(settings: dict) -> str:
     return f"+tuning({','.join(parts)})" if parts else ""
 
 
-def _tracker_version(settings: dict) -> str:
+def _defaults_version(settings: dict) -> str:
     """Name the default T-tracker and guard when ``hydranext@settings`` takes them.
 
     Both defaults changed after episodes had been cached under the old ones (PID(T), no guard).
@@ -297,7 +297,7 @@ def policy_version(name: str) -> str:
     Empty for rule-based policies and when no checkpoint exists yet (building the policy then
     fails with the message that says how to train one). ``hydranext`` and its variants add the
     tuned settings they take from the tuning file when these are not the defaults, and the
-    default T-tracker when they take it.
+    default T-tracker and collision guard when they take them.
     """
     base, settings = parse_policy_name(name)
     if base not in LEARNED_POLICIES:
@@ -318,7 +318,7 @@ def policy_version(name: str) -> str:
     version = f"{sha}+model-{hashlib.sha256(model).hexdigest()[:12]}"
     if base != "hydranext":
         return version
-    return version + _tuning_version(settings) + _tracker_version(settings)
+    return version + _tuning_version(settings) + _defaults_version(settings)
 
 
 def make_policy(name: str) -> Policy:
