@@ -325,21 +325,18 @@ class FaultInjector:
             [config.position_std, config.position_std, config.heading_std, config.speed_std]
         )
         self.estimator = None
-        if config.ekf:
-            from controllers.estimation import EgoStateEstimator
-
-            std = np.maximum(self.sigma, _MIN_MEASUREMENT_STD)
-            self.estimator = EgoStateEstimator(
-                params, self.dt, process_std=config.ego_process_std, measurement_std=tuple(std)
-            )
         self.agent_tracks = None
-        if config.ekf and config.ekf_agents and config.noise and config.noise_agents:
-            from controllers.estimation import AgentTracks
+        if config.ekf:
+            from controllers.estimation import AgentTracks, EgoStateEstimator
 
-            std = np.maximum(self.sigma, _MIN_MEASUREMENT_STD)
-            self.agent_tracks = AgentTracks(
-                self.dt, accel_std=config.agent_accel_std, measurement_std=tuple(std)
+            std = tuple(np.maximum(self.sigma, _MIN_MEASUREMENT_STD))
+            self.estimator = EgoStateEstimator(
+                params, self.dt, process_std=config.ego_process_std, measurement_std=std
             )
+            if config.ekf_agents and config.noise and config.noise_agents:
+                self.agent_tracks = AgentTracks(
+                    self.dt, accel_std=config.agent_accel_std, measurement_std=std
+                )
         self._estimating = False
         self._pending: deque = deque()
         self._last = None
@@ -375,10 +372,7 @@ class FaultInjector:
                 # never inherits a vanished one's track
                 seen = self.agent_tracks.update(list(agents), seen, time)
             err = seen - states
-            self._agent_sq_err += (
-                float((err[:, :2] ** 2).sum(axis=1).sum()),
-                float((err[:, 3] ** 2).sum()),
-            )
+            self._agent_sq_err += ((err[:, :2] ** 2).sum(), (err[:, 3] ** 2).sum())
             self._agent_count += len(states)
             return seen
 
