@@ -109,7 +109,9 @@ def main(
         "policy": "idm",
         "scenarios": scenarios,
         "seeds": [int(s) for s in seeds],
-        "noise": {"position_std": 0.5, "heading_std": 0.02, "speed_std": 0.5},
+        "noise": {
+            k: getattr(FaultConfig(), k) for k in ("position_std", "heading_std", "speed_std")
+        },
         "rows": results,
     }
     return emit(payload, "\n".join(lines), json_path)
