@@ -14,9 +14,13 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+from tqdm import tqdm
 
 from bench.report import emit
+from planner.registry import make_policy
 from sim.faults import AGENT_ACCEL_STD, EGO_PROCESS_STD, FaultConfig
+from sim.runner import run_episode
+from sim.scenarios import SCENARIO_IDS
 
 EGO_CANDIDATES: tuple[tuple[float, float, float, float], ...] = (
     (0.1, 0.1, 0.02, 0.2),
@@ -59,9 +63,6 @@ def settings() -> list[tuple[str, FaultConfig]]:
 
 def measure(config: FaultConfig, scenarios: Sequence[str], seeds: Sequence[int]) -> dict:
     """Return the mean over episodes of each RMS error for one fault setting."""
-    from planner.registry import make_policy
-    from sim.runner import run_episode
-
     errors: dict[str, list[float]] = {key: [] for key in _KEYS}
     for scenario in scenarios:
         for seed in seeds:
@@ -91,10 +92,6 @@ def main(
     show_progress : bool
         Show a progress bar over the rows.
     """
-    from tqdm import tqdm
-
-    from sim.scenarios import SCENARIO_IDS
-
     scenarios = list(SCENARIO_IDS if scenarios is None else scenarios)
     results = {}
     for name, config in tqdm(settings(), desc="estimation", disable=not show_progress):

@@ -12,9 +12,12 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import torch
 from matplotlib.figure import Figure  # no pyplot: no global backend switch
 from matplotlib.patches import FancyBboxPatch
 
+from planner.registry import make_policy
+from sim.files import atomic_write
 from sim.visual import draw_refinement, proposal_spread, record_episode
 
 REFINEMENT_SCENARIOS = {
@@ -27,10 +30,6 @@ PNG = {"dpi": 80, "metadata": {"Software": None}}  # small files, no version sta
 
 def refinement_figure(seed: int = DEFAULT_SEED) -> Figure:
     """Draw one refinement step per scenario of :data:`REFINEMENT_SCENARIOS`, stacked."""
-    import torch
-
-    from planner.registry import make_policy
-
     torch.set_num_threads(1)
     figure = Figure(figsize=(10.0, 4.2 * len(REFINEMENT_SCENARIOS)), layout="constrained")
     for k, (label, scenario) in enumerate(REFINEMENT_SCENARIOS.items()):
@@ -121,8 +120,6 @@ def architecture_figure() -> Figure:
 
 def main(out: str | Path = "docs/figures", seed: int = DEFAULT_SEED) -> list[Path]:
     """Write ``refinement.png`` and ``architecture.png`` into ``out``; return their paths."""
-    from sim.files import atomic_write
-
     out = Path(out)
     paths = []
     for name, figure in (

@@ -17,8 +17,9 @@ import torch
 
 from bench.report import emit
 from planner.hydranext import HydraNeXtPolicy
-from planner.policy import EpisodeContext, Policy, PolicyOutput
+from planner.registry import make_policy
 from sim.observation import Observation
+from sim.policy import EpisodeContext, Policy, PolicyOutput
 from sim.runner import run_episode
 from sim.scenarios import GROUPS
 from sim.seeds import EVAL_SEEDS
@@ -57,8 +58,6 @@ def main(
 ) -> dict:
     """Time the planner in closed loop and print/write the per-stage table."""
     torch.set_num_threads(1)
-    from planner.registry import make_policy
-
     # the shipped policy (its default T-tracker and tuning), at the requested sampler setting
     planner = make_policy(f"hydranext@n={num_proposals},sampler={sampler},steps={inference_steps}")
     timed = _Timed(planner)
@@ -74,13 +73,13 @@ def main(
             "inference_steps": inference_steps,
             "steps_timed": len(rows),
             "threads": 1,
-            "trajectory_tracker": planner.trajectory_tracker,
+            "trajectory_tracker": planner.config.tracker,
         }
     }
     lines = [
         f"planning step, {sampler.upper()}-{inference_steps}, N = {num_proposals}, "
         f"{len(rows)} closed-loop steps, one thread; stage 'pid' is T's tracker "
-        f"({planner.trajectory_tracker})",
+        f"({planner.config.tracker})",
         "",
         "| stage | median ms | p95 ms |",
         "|---|---|---|",

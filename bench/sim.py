@@ -12,12 +12,13 @@ from __future__ import annotations
 import time
 
 import numpy as np
+import torch
 
 from bench.report import emit
 from dynamics import ActuationMap
-from planner.policy import EpisodeContext
 from planner.registry import make_policy
 from sim.observation import ObservationBuilder
+from sim.policy import EpisodeContext
 from sim.scenarios import SCENARIOS, make_env
 from sim.seeds import EVAL_SEEDS
 
@@ -60,8 +61,6 @@ def _episode(scenario: str, seed: int, policy_name: str | None) -> tuple[int, fl
 
 def run(policies: list[str], episodes: int = 2, scenarios: list[str] | None = None) -> dict:
     """Time every scenario with a zero action and with each policy."""
-    import torch
-
     torch.set_num_threads(1)
     names = scenarios if scenarios is not None else list(SCENARIOS)
     seeds = list(EVAL_SEEDS)[:episodes]

@@ -13,6 +13,7 @@ import numpy as np
 
 from bench.report import emit
 from controllers.base import ReferenceTrajectory
+from controllers.mpc_common import MPCConfig
 from controllers.registry import make_tracker
 from dynamics import KinematicBicycle, VehicleParams
 from sim.comfort import comfort_signals, comfort_violations
@@ -161,8 +162,6 @@ def run(trackers: list[str] | None = None, repeats: int = 3) -> dict[str, dict]:
         registry_name, options = TRACKERS[name]
         kwargs = dict(options)
         if "horizon" in kwargs:
-            from controllers.mpc_common import MPCConfig
-
             kwargs["config"] = MPCConfig(horizon=kwargs.pop("horizon"))
         tracker = make_tracker(registry_name, params=params, dt=DT, **kwargs)
         per_ref = {}

@@ -54,7 +54,9 @@ reference the path continues straight (as :meth:`ReferenceTrajectory.sample` ext
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from dataclasses import dataclass
 from functools import lru_cache
 
 import control
@@ -65,6 +67,7 @@ from dynamics import ActuationMap, VehicleParams
 
 __all__ = [
     "InfiniteHorizonLQRTracker",
+    "LQRConfig",
     "LQRTracker",
     "lateral_error_model",
     "riccati_recursion",
@@ -304,8 +307,110 @@ def _speed_fit_rows(horizon: int, dt: float, jerk_penalty: float) -> tuple[np.nd
 
 
 # ---------------------------------------------------------------------------- trackers
+@dataclass(frozen=True)
+class LQRConfig:
+    """Weights, horizon and regularisation of the split LQR trackers (nuPlan's defaults).
+
+    Parameters
+    ----------
+    q_longitudinal, r_longitudinal : float
+        Weights of the one-step speed LQR (nuPlan: 10, 1).
+    q_lateral : sequence of 3 floats
+        Stage and terminal weights of ``[lateral error, heading error, wheel angle]``
+        (nuPlan: 1, 10, 0).
+    r_lateral : float
+        Weight of the wheel-angle rate (nuPlan: 1).
+    tracking_horizon : int
+        Steps of the lateral horizon and of the speed look-ahead (nuPlan: 10).
+    jerk_penalty, curvature_rate_penalty : float
+        Regularisation of the reference speed and curvature fits (nuPlan: 1e-4, 1e-2).
+    stopping_velocity, stopping_gain : float
+        Below this speed (vehicle and reference) a P-controller with this gain holds the stop
+        and the wheel angle is frozen (nuPlan: 0.2 m/s, 0.5).
+    acceleration_feedforward : bool
+        Penalise the deviation from the fitted reference acceleration instead of the
+        acceleration itself (not in nuPlan). The speed-only loop otherwise lags a decelerating
+        reference by ``r / (q N dt)`` of its deceleration (0.3 m/s at 3 m/s^2) and overshoots a
+        time-indexed stop by about 3 m; with it, about 1 m.
+
+    Raises
+    ------
+    ValueError
+        For a value out of range; the message names it.
+    """
+
+    q_longitudinal: float = 10.0
+    r_longitudinal: float = 1.0
+    q_lateral: tuple[float, float, float] = (1.0, 10.0, 0.0)
+    r_lateral: float = 1.0
+    tracking_horizon: int = 10
+    jerk_penalty: float = 1e-4
+    curvature_rate_penalty: float = 1e-2
+    stopping_velocity: float = 0.2
+    stopping_gain: float = 0.5
+    acceleration_feedforward: bool = False
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.acceleration_feedforward, (bool, np.bool_)):
+            raise ValueError(
+                f"acceleration_feedforward must be a bool, got {self.acceleration_feedforward!r}"
+            )
+        checks = {
+            "q_longitudinal": {"nonneg": True},
+            "r_longitudinal": {"positive": True},
+            "r_lateral": {"positive": True},
+            "jerk_penalty": {"positive": True},
+            "curvature_rate_penalty": {"positive": True},
+            "stopping_velocity": {"nonneg": True},
+            "stopping_gain": {"positive": True},
+        }
+        for name, kind in checks.items():
+            object.__setattr__(self, name, _check_finite(name, getattr(self, name), **kind))
+        weights = tuple(_check_weights("q_lateral", self.q_lateral, 3).tolist())
+        object.__setattr__(self, "q_lateral", weights)
+        object.__setattr__(self, "acceleration_feedforward", bool(self.acceleration_feedforward))
+        horizon = self.tracking_horizon
+        if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
+            raise ValueError(f"tracking_horizon must be a positive integer, got {horizon!r}")
+        object.__setattr__(self, "tracking_horizon", int(horizon))
+
+
+def lqr_config(config: LQRConfig | None, overrides: dict) -> LQRConfig:
+    """Return ``config`` (the default one if None) with ``overrides`` replaced, validated.
+
+    Raises
+    ------
+    ValueError
+        For a config of another type or an override that is not an :class:`LQRConfig` field.
+    """
+    if config is None:
+        config = LQRConfig()
+    if not isinstance(config, LQRConfig):
+        raise ValueError(f"config must be an LQRConfig, got {type(config).__name__}")
+    unknown = sorted(set(overrides) - set(LQRConfig.__dataclass_fields__))
+    if unknown:
+        raise ValueError(
+            f"unknown LQR settings {unknown}; choose from {list(LQRConfig.__dataclass_fields__)}"
+        )
+    return dataclasses.replace(config, **overrides) if overrides else config
+
+
 class _SplitLQRBase(Tracker):
-    """Longitudinal LQR and reference processing shared by the two lateral solvers."""
+    """Longitudinal LQR and reference processing shared by the two lateral solvers.
+
+    Parameters
+    ----------
+    params : VehicleParams, optional
+        Vehicle model; highway-env's by default.
+    dt : float
+        Control period and discretisation step [s].
+    actuation : ActuationMap, optional
+        Map to control tuples.
+    config : LQRConfig, optional
+        Weights, horizon and regularisation (nuPlan's by default).
+    **overrides
+        :class:`LQRConfig` fields that replace those of ``config`` (``tracking_horizon=20``).
+    """
 
     def __init__(
         self,
@@ -313,42 +418,19 @@ class _SplitLQRBase(Tracker):
         dt: float = 0.1,
         actuation: ActuationMap | None = None,
         *,
-        q_longitudinal: float = 10.0,
-        r_longitudinal: float = 1.0,
-        q_lateral: tuple[float, float, float] = (1.0, 10.0, 0.0),
-        r_lateral: float = 1.0,
-        tracking_horizon: int = 10,
-        jerk_penalty: float = 1e-4,
-        curvature_rate_penalty: float = 1e-2,
-        stopping_velocity: float = 0.2,
-        stopping_gain: float = 0.5,
-        acceleration_feedforward: bool = False,
+        config: LQRConfig | None = None,
+        **overrides,
     ) -> None:
         super().__init__(params, dt, actuation)
-        if not isinstance(acceleration_feedforward, (bool, np.bool_)):
-            raise ValueError(
-                f"acceleration_feedforward must be a bool, got {acceleration_feedforward!r}"
-            )
-        self.acceleration_feedforward = bool(acceleration_feedforward)
-        self.q_longitudinal = _check_finite("q_longitudinal", q_longitudinal, nonneg=True)
-        self.r_longitudinal = _check_finite("r_longitudinal", r_longitudinal, positive=True)
-        self.q_lateral = _check_weights("q_lateral", q_lateral, 3)
-        self.r_lateral = _check_finite("r_lateral", r_lateral, positive=True)
-        if (
-            isinstance(tracking_horizon, bool)
-            or not isinstance(tracking_horizon, (int, np.integer))
-            or tracking_horizon < 1
-        ):
-            raise ValueError(
-                f"tracking_horizon must be a positive integer, got {tracking_horizon!r}"
-            )
-        self.tracking_horizon = int(tracking_horizon)
-        self.jerk_penalty = _check_finite("jerk_penalty", jerk_penalty, positive=True)
-        self.curvature_rate_penalty = _check_finite(
-            "curvature_rate_penalty", curvature_rate_penalty, positive=True
-        )
-        self.stopping_velocity = _check_finite("stopping_velocity", stopping_velocity, nonneg=True)
-        self.stopping_gain = _check_finite("stopping_gain", stopping_gain, positive=True)
+        self.config = c = lqr_config(config, overrides)
+        self.acceleration_feedforward = c.acceleration_feedforward  # the expert switches it
+        self.q_longitudinal, self.r_longitudinal = c.q_longitudinal, c.r_longitudinal
+        self.q_lateral = np.array(c.q_lateral, dtype=float)
+        self.r_lateral = c.r_lateral
+        self.tracking_horizon = c.tracking_horizon
+        self.jerk_penalty = c.jerk_penalty
+        self.curvature_rate_penalty = c.curvature_rate_penalty
+        self.stopping_velocity, self.stopping_gain = c.stopping_velocity, c.stopping_gain
 
         n = self.tracking_horizon
         self._steps = np.arange(n + 1) * self.dt
@@ -482,25 +564,10 @@ class LQRTracker(_SplitLQRBase):
         Control period and discretisation step [s].
     actuation : ActuationMap, optional
         Map to control tuples.
-    q_longitudinal, r_longitudinal : float
-        Weights of the one-step speed LQR (nuPlan: 10, 1).
-    q_lateral : sequence of 3 floats
-        Stage and terminal weights of ``[lateral error, heading error, wheel angle]``
-        (nuPlan: 1, 10, 0).
-    r_lateral : float
-        Weight of the wheel-angle rate (nuPlan: 1).
-    tracking_horizon : int
-        Steps of the lateral horizon and of the speed look-ahead (nuPlan: 10).
-    jerk_penalty, curvature_rate_penalty : float
-        Regularisation of the reference speed and curvature fits (nuPlan: 1e-4, 1e-2).
-    stopping_velocity, stopping_gain : float
-        Below this speed (vehicle and reference) a P-controller with this gain holds the stop
-        and the wheel angle is frozen (nuPlan: 0.2 m/s, 0.5).
-    acceleration_feedforward : bool
-        Penalise the deviation from the fitted reference acceleration instead of the
-        acceleration itself (not in nuPlan). The speed-only loop otherwise lags a decelerating
-        reference by ``r / (q N dt)`` of its deceleration (0.3 m/s at 3 m/s^2) and overshoots a
-        time-indexed stop by about 3 m; with it, about 1 m.
+    config : LQRConfig, optional
+        Weights, horizon and regularisation (nuPlan's by default).
+    **overrides
+        :class:`LQRConfig` fields that replace those of ``config``.
 
     Notes
     -----
@@ -575,9 +642,7 @@ class InfiniteHorizonLQRTracker(_SplitLQRBase):
 
     Parameters
     ----------
-    params, dt, actuation, q_longitudinal, r_longitudinal, q_lateral, r_lateral,
-    tracking_horizon, jerk_penalty, curvature_rate_penalty, stopping_velocity, stopping_gain,
-    acceleration_feedforward
+    params, dt, actuation, config, **overrides
         As for :class:`LQRTracker`; ``tracking_horizon`` sets the speed look-ahead and the
         curvature preview.
     speed_grid : array_like, optional
@@ -594,34 +659,12 @@ class InfiniteHorizonLQRTracker(_SplitLQRBase):
         dt: float = 0.1,
         actuation: ActuationMap | None = None,
         *,
-        q_longitudinal: float = 10.0,
-        r_longitudinal: float = 1.0,
-        q_lateral: tuple[float, float, float] = (1.0, 10.0, 0.0),
-        r_lateral: float = 1.0,
-        tracking_horizon: int = 10,
-        jerk_penalty: float = 1e-4,
-        curvature_rate_penalty: float = 1e-2,
-        stopping_velocity: float = 0.2,
-        stopping_gain: float = 0.5,
-        acceleration_feedforward: bool = False,
+        config: LQRConfig | None = None,
         speed_grid: np.ndarray | None = None,
+        **overrides,
     ) -> None:
         self._grid_arg = speed_grid
-        super().__init__(
-            params,
-            dt,
-            actuation,
-            q_longitudinal=q_longitudinal,
-            r_longitudinal=r_longitudinal,
-            q_lateral=q_lateral,
-            r_lateral=r_lateral,
-            tracking_horizon=tracking_horizon,
-            jerk_penalty=jerk_penalty,
-            curvature_rate_penalty=curvature_rate_penalty,
-            stopping_velocity=stopping_velocity,
-            stopping_gain=stopping_gain,
-            acceleration_feedforward=acceleration_feedforward,
-        )
+        super().__init__(params, dt, actuation, config=config, **overrides)
 
     def _setup(self) -> None:
         speed_grid = self._grid_arg

@@ -9,10 +9,15 @@ A checkpoint is a directory::
 Loading verifies the format version, the weights' SHA-256 (a truncated or modified file is
 caught before it is parsed), and that the tensors present are exactly those the config's
 model expects, with the same shapes; every failure names the file and the mismatch.
+
+:func:`load_model` builds the :class:`~learned.model.HydraModel` a checkpoint describes;
+:func:`load_cached_model` does so once per process and file version (the policies of one
+evaluation worker share it, and never change it).
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 from pathlib import Path
@@ -20,11 +25,19 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
+from learned.model import HydraModel, ModelConfig
 from sim.files import atomic_write, atomic_write_text, file_sha256
 
 FORMAT_VERSION = 1
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "hydranext"
+"""The shipped checkpoint."""
+
+
+def checkpoint_path(path: str | os.PathLike | None = None) -> Path:
+    """Return ``path`` as a ``Path``, or the shipped checkpoint when it is ``None``."""
+    return DEFAULT_CHECKPOINT if path is None else Path(path)
 
 
 def save_checkpoint(directory: str | os.PathLike, state: dict[str, torch.Tensor], config: dict):
@@ -154,3 +167,52 @@ def _difference(expected: dict[str, tuple], found: dict[str, tuple]) -> str:
     extra = sorted(set(found) - set(expected))
     changed = sorted(k for k in set(found) & set(expected) if found[k] != expected[k])
     return f"missing {missing[:5]}, unexpected {extra[:5]}, reshaped {changed[:5]}"
+
+
+def load_model(directory: str | os.PathLike) -> tuple[HydraModel, dict]:
+    """Load a checkpoint into a :class:`HydraModel` (in eval mode).
+
+    Returns
+    -------
+    model : HydraModel
+    record : dict
+        The checkpoint's config.
+
+    Raises
+    ------
+    ValueError
+        If the checkpoint is corrupt, of another format, or does not fit its own config.
+    """
+    state, record = load_checkpoint(directory)
+    model = HydraModel(ModelConfig.from_json(record["model"]))
+    check_state_matches(model, state, str(directory))
+    model.load_state_dict(state)
+    model.eval()
+    return model, record
+
+
+@functools.lru_cache(maxsize=4)
+def _cached_model(path: str, mtime: float) -> tuple[HydraModel, dict]:
+    return load_model(path)
+
+
+def load_cached_model(path: str | os.PathLike | None = None) -> tuple[HydraModel, dict]:
+    """Load (once per process and file version) the model of a checkpoint directory.
+
+    The model is shared by every caller in the process: treat it as read-only.
+
+    Parameters
+    ----------
+    path : path, optional
+        The checkpoint directory (the shipped one by default).
+
+    Raises
+    ------
+    ValueError
+        If there is no checkpoint at ``path``, or it fails its checks.
+    """
+    root = checkpoint_path(path)
+    config = root / CONFIG_NAME
+    if not config.exists():
+        raise ValueError(f"no checkpoint at {root}: train one with `hydranext train --out {root}`")
+    return _cached_model(str(root), config.stat().st_mtime)

@@ -13,6 +13,7 @@ import torch
 
 from learned.labels import LABEL_KEYS
 from learned.schema import MODEL_INPUTS
+from sim.observation import Observation
 
 TARGETS = ("traj", "ctrl", "ctrl_seq")
 
@@ -27,6 +28,12 @@ def to_tensors(arrays: dict[str, np.ndarray], keys: tuple[str, ...]) -> dict[str
         else:
             out[key] = torch.from_numpy(value.astype(np.float32))
     return out
+
+
+def observation_batch(observation: Observation) -> dict[str, torch.Tensor]:
+    """Return the model inputs of one :class:`sim.observation.Observation` as a batch of one."""
+    arrays = {key: getattr(observation, key) for key in MODEL_INPUTS}
+    return {key: value[None] for key, value in to_tensors(arrays, MODEL_INPUTS).items()}
 
 
 def episode_split(

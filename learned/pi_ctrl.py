@@ -63,6 +63,25 @@ SEQUENCE_STEPS = {2: CTRL_STEPS, 10: DP_STEPS}
 """Tuples that field holds: 4 at 2 Hz (0 .. 1.5 s), 10 at 10 Hz (0 .. 0.9 s)."""
 
 
+class SequenceRate:
+    """What a decoder's sequence rate implies; mixed into the frozen configs of pi_ctrl and pi_dp.
+
+    The config class must define ``frequency_hz`` (one of :data:`FREQUENCIES_HZ`).
+    """
+
+    frequency_hz: int
+
+    @property
+    def period_s(self) -> float:
+        """Time between two decoded tuples [s] (0.5 at 2 Hz, 0.1 at 10 Hz)."""
+        return 1.0 / self.frequency_hz
+
+    @property
+    def target_field(self) -> str:
+        """The sample field whose first tuples (``steps`` or ``horizon``) are the targets."""
+        return SEQUENCE_FIELDS[self.frequency_hz]
+
+
 def check_frequency(name: str, value: object) -> int:
     """Return ``value`` if it is one of :data:`FREQUENCIES_HZ`, else raise naming it.
 
@@ -93,7 +112,7 @@ def _check_bins(name: str, bins: Sequence[float], low: float, high: float) -> No
 
 
 @dataclass(frozen=True)
-class ControlDecoderConfig:
+class ControlDecoderConfig(SequenceRate):
     """Sizes and discretisation of :class:`ControlDecoder`.
 
     Parameters
@@ -146,16 +165,6 @@ class ControlDecoderConfig:
         _check_bins("throttle_bins", self.throttle_bins, 0.0, 1.0)
         if not (isinstance(self.brake_threshold, int | float) and 0 < self.brake_threshold < 1):
             raise ValueError(f"brake_threshold must lie in (0, 1), got {self.brake_threshold!r}")
-
-    @property
-    def period_s(self) -> float:
-        """Time between two decoded tuples [s] (0.5 at 2 Hz, 0.1 at 10 Hz)."""
-        return 1.0 / self.frequency_hz
-
-    @property
-    def target_field(self) -> str:
-        """The sample field whose first ``steps`` tuples are the training targets."""
-        return SEQUENCE_FIELDS[self.frequency_hz]
 
 
 def control_targets(ctrl: Tensor, cfg: ControlDecoderConfig) -> dict[str, Tensor]:
@@ -244,13 +253,18 @@ class ControlDecoder(nn.Module):
             "steer": self.steer_head(h),
         }
 
-    def decode(self, outputs: Mapping[str, Tensor]) -> dict[str, Tensor]:
+    def decode(
+        self, outputs: Mapping[str, Tensor], brake_threshold: float | None = None
+    ) -> dict[str, Tensor]:
         """Decode the most likely control tuple per step, with the class probabilities.
 
         Parameters
         ----------
         outputs : mapping of str to Tensor
             Output of :meth:`forward`.
+        brake_threshold : float, optional
+            Brake probability threshold in (0, 1) for this call (``cfg.brake_threshold``
+            otherwise); the decoder itself is left as it is.
 
         Returns
         -------
@@ -263,7 +277,11 @@ class ControlDecoder(nn.Module):
         brake_prob = torch.sigmoid(outputs["brake"])
         throttle_prob = outputs["throttle"].softmax(dim=-1)
         steer_prob = outputs["steer"].softmax(dim=-1)
-        brake = brake_prob > self.cfg.brake_threshold
+        if brake_threshold is None:
+            brake_threshold = self.cfg.brake_threshold
+        elif not (isinstance(brake_threshold, int | float) and 0 < brake_threshold < 1):
+            raise ValueError(f"brake_threshold must lie in (0, 1), got {brake_threshold!r}")
+        brake = brake_prob > brake_threshold
         throttle = self.throttle_values[throttle_prob.argmax(dim=-1)]
         throttle = torch.where(brake, torch.zeros_like(throttle), throttle)
         steer = self.steer_values[steer_prob.argmax(dim=-1)]

@@ -43,7 +43,7 @@ from learned.encoder import (
     mlp,
     sinusoidal_embedding,
 )
-from learned.pi_ctrl import SEQUENCE_FIELDS, SEQUENCE_STEPS, check_frequency
+from learned.pi_ctrl import SEQUENCE_STEPS, SequenceRate, check_frequency
 
 SAMPLERS = ("ddim", "ddpm")
 BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2")
@@ -54,7 +54,7 @@ BRAKE_THROTTLE = -1.0
 
 
 @dataclass(frozen=True)
-class DiffusionPolicyConfig:
+class DiffusionPolicyConfig(SequenceRate):
     """Sizes and noise schedule of :class:`DiffusionPolicy`.
 
     Parameters
@@ -140,16 +140,6 @@ class DiffusionPolicyConfig:
             raise ValueError(f"ddim_eta must be a finite number, got {self.ddim_eta!r}")
         if self.ddim_eta < 0:
             raise ValueError(f"ddim_eta must be >= 0, got {self.ddim_eta!r}")
-
-    @property
-    def period_s(self) -> float:
-        """Time between two action steps [s] (0.1 at 10 Hz, 0.5 at 2 Hz)."""
-        return 1.0 / self.frequency_hz
-
-    @property
-    def target_field(self) -> str:
-        """The sample field whose first ``horizon`` tuples are the training targets."""
-        return SEQUENCE_FIELDS[self.frequency_hz]
 
     def make_scheduler(self, kind: str) -> DDPMScheduler | DDIMScheduler:
         """Build a fresh diffusers scheduler of ``kind`` ("ddpm" or "ddim") with this schedule."""
@@ -423,6 +413,7 @@ class DiffusionPolicy(nn.Module):
         ego_token: Tensor,
         num_proposals: int | None = None,
         generator: torch.Generator | None = None,
+        scheduler: DDPMScheduler | DDIMScheduler | None = None,
     ) -> Tensor:
         """Denoise N proposals per sample.
 
@@ -437,6 +428,10 @@ class DiffusionPolicy(nn.Module):
         generator : torch.Generator, optional
             Source of the initial noise and of the DDPM step noise; the same seed gives the same
             proposals.
+        scheduler : diffusers.DDPMScheduler or diffusers.DDIMScheduler, optional
+            Sample with this scheduler, at the timesteps it is set to, instead of
+            :attr:`sampler` (another sampler or step count for one caller, without changing
+            the model; build it with :meth:`DiffusionPolicyConfig.make_scheduler`).
 
         Returns
         -------
@@ -452,14 +447,25 @@ class DiffusionPolicy(nn.Module):
         gen_device = generator.device if generator is not None else tokens.device
         x = torch.randn(shape, generator=generator, device=gen_device, dtype=tokens.dtype)
         x = x.to(tokens.device) * self.sampler.init_noise_sigma
-        sched = self.sampler
-        if sched.num_inference_steps != c.inference_steps:
-            sched.set_timesteps(c.inference_steps)
+        if scheduler is None:
+            sched = self.sampler
+            if sched.num_inference_steps != c.inference_steps:
+                sched.set_timesteps(c.inference_steps)
+        else:
+            if not isinstance(scheduler, DDPMScheduler | DDIMScheduler):
+                raise ValueError(
+                    f"scheduler must be a diffusers DDPMScheduler or DDIMScheduler, got "
+                    f"{type(scheduler).__name__}"
+                )
+            if scheduler.num_inference_steps is None:
+                raise ValueError("scheduler has no timesteps; call its set_timesteps first")
+            sched = scheduler
+        ddim = isinstance(sched, DDIMScheduler)
         kvs, bias = self._scene(tokens, pad_mask, n)
         # the conditions of all denoising steps at once
         offset, shifts = self._conditions(sched.timesteps.to(x.device), ego_token)
-        step_kwargs = {"eta": c.ddim_eta} if c.sampler == "ddim" else {}
-        fast = _deterministic_ddim(sched, c.ddim_eta) if c.sampler == "ddim" else None
+        step_kwargs = {"eta": c.ddim_eta} if ddim else {}
+        fast = _deterministic_ddim(sched, c.ddim_eta) if ddim else None
         for i, t in enumerate(sched.timesteps):
             step = slice(i, i + 1)
             out = self._denoise(x, offset[:, step], [s[:, step] for s in shifts], kvs, bias)

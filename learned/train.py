@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import hashlib
+import itertools
 import json
 import math
 import os
@@ -22,12 +24,13 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as nnf
+from tqdm.auto import tqdm
 
-from learned.checkpoint import check_state_matches, load_checkpoint, save_checkpoint
-from learned.collect import CODE_VERSION
+from learned.checkpoint import load_model, save_checkpoint, write_config
+from learned.collection import CODE_VERSION, load_collections
 from learned.dataset import LABEL_KEYS, TrainingSet, episode_split
 from learned.encoder import STATUS_EGO_FEATURES
-from learned.labels import LabelConfig
+from learned.labels import LabelConfig, metric_labels
 from learned.losses import (
     LossWeights,
     control_loss,
@@ -43,8 +46,10 @@ from learned.pi_traj import (
     ScoreWeights,
     TrajectoryDecoderConfig,
 )
+from learned.vocabulary import build_vocabulary
 from sim.files import atomic_write
 from sim.observation import EGO_FEATURES
+from sim.scenarios import SCENARIO_IDS
 
 EGO_STATUS_CHOICES = {"status": STATUS_EGO_FEATURES, "all": EGO_FEATURES}
 """``TrainConfig.ego_status``: the ego features the encoder reads."""
@@ -201,11 +206,6 @@ def vocabulary_and_labels(
     arrays: dict, config: TrainConfig, cache_dir: Path, data_hash: str, progress: bool = True
 ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """Build (or load from the cache) the vocabulary and the per-anchor labels."""
-    import hashlib
-
-    from learned.labels import metric_labels
-    from learned.vocabulary import build_vocabulary
-
     label_config = config.label_config()
     label_key = hashlib.sha256(json.dumps(asdict(label_config), sort_keys=True).encode())
     key = f"{data_hash[:16]}-v{config.vocab_size}-s{config.seed}-l{label_key.hexdigest()[:8]}"
@@ -277,8 +277,6 @@ def successful_samples(arrays: dict, manifest: dict, indices: np.ndarray) -> np.
     ValueError
         If no sample is left.
     """
-    from sim.scenarios import SCENARIO_IDS
-
     position = {sid: k for k, sid in enumerate(SCENARIO_IDS)}
     good = {
         (position[e["scenario"]], int(e["seed"]))
@@ -324,7 +322,7 @@ def train(
     ----------
     data_dir : path, comma list of paths, or list of paths
         A complete collection (``hydranext collect``), or several trained on as one
-        (:func:`learned.collect.load_collections`).
+        (:func:`learned.collection.load_collections`).
     out_dir : path
         The checkpoint directory; ``train_state.pt``, ``log.csv`` and the label cache live in
         ``<out_dir>/work`` (resumed from when present and the config matches).
@@ -338,8 +336,6 @@ def train(
     pathlib.Path
         The checkpoint directory.
     """
-    from learned.collect import load_collections
-
     cfg = config if config is not None else TrainConfig()
     torch.set_num_threads(cfg.threads)
     out = Path(out_dir)
@@ -393,8 +389,6 @@ def train(
     batches = train_set.batches(cfg.batch_size, generator)
     bar = None
     if progress:
-        from tqdm.auto import tqdm
-
         bar = tqdm(total=cfg.steps, initial=step, desc="train", unit="step")
     writer = _log_writer(log_path, fresh=step == 0)
     val_metrics: dict = {}
@@ -539,8 +533,6 @@ def calibrate_score_weights(
         ``weights`` (a ``ScoreWeights`` as a dict), its ``pass_rate`` and ``l2``, and the
         ``release`` weights' ``pass_rate`` and ``l2`` for comparison.
     """
-    import itertools
-
     model.eval()
     metrics = model.pi_traj.cfg.metrics
     missing = [m for m in metrics if m not in data.tensors]
@@ -649,9 +641,6 @@ def recalibrate(
     ValueError
         If ``data_dir`` is not the checkpoint's collection, or it holds no validation episodes.
     """
-    from learned.checkpoint import write_config
-    from learned.collect import load_collections
-
     model, record = load_model(checkpoint_dir)
     arrays, manifest = load_collections(data_dir)
     if manifest["content_hash"] != record["data"]["content_hash"]:
@@ -735,20 +724,3 @@ def _log_writer(path: Path, fresh: bool):
             out.writerow(row)
 
     return write
-
-
-def load_model(directory: str | os.PathLike) -> tuple[HydraModel, dict]:
-    """Load a checkpoint into a :class:`HydraModel` (in eval mode).
-
-    Raises
-    ------
-    ValueError
-        If the checkpoint is corrupt, of another format, or does not fit its own config.
-    """
-    state, record = load_checkpoint(directory)
-    model_cfg = ModelConfig.from_json(record["model"])
-    model = HydraModel(model_cfg)
-    check_state_matches(model, state, str(directory))
-    model.load_state_dict(state)
-    model.eval()
-    return model, record

@@ -30,8 +30,8 @@ from dynamics import KinematicBicycle, VehicleParams
 from planner.forecast import AgentForecast, forecast_agents
 from planner.junction import GapAcceptance, JunctionConfig
 from planner.local_path import LocalPath
-from planner.policy import EpisodeContext, Policy, PolicyOutput
 from sim.observation import LanePolylines, Observation
+from sim.policy import EpisodeContext, Policy, PolicyOutput
 
 
 @dataclass(frozen=True)

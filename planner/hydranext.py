@@ -7,8 +7,12 @@ One step of :class:`HydraNeXtPolicy` (``"hydranext"``), under ``torch.inference_
 3. pi_ctrl decodes C^1 .. C^4 (2 Hz);
 4. pi_dp samples N proposals (10 Hz), its noise drawn from a ``torch.Generator`` seeded from the
    episode seed, so that the same seed gives the same controls;
-5. PID(T) with the TCP waypoint PID;
-6. :func:`planner.refinement.refine`: nearest-neighbour matching and the brake-vote ensemble.
+5. T's candidate control: LQR(T) in the shipped planner, PID(T) with the TCP waypoint PID as
+   in the paper (``HydraNeXtConfig.tracker``);
+6. :func:`planner.refinement.refine`: nearest-neighbour matching and the brake-vote ensemble;
+7. the collision guard on the final control (:mod:`planner.guard`; an extension, on by default).
+
+Every setting lives in one :class:`HydraNeXtConfig`, whose default is the shipped planner.
 
 The rates in 3. and 4. are the loaded model's (``model.config.ctrl.frequency_hz``, 2 Hz by
 default, and ``model.config.dp.frequency_hz``, 10 Hz by default; the paper's frequency
@@ -31,6 +35,8 @@ a safe brake (brake, wheels straight).
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import os
 import time
 from dataclasses import dataclass, field
@@ -40,23 +46,25 @@ import torch
 
 from controllers.base import ReferenceTrajectory, Tracker
 from controllers.pid import PIDTracker
-from controllers.registry import make_tracker
+from controllers.registry import TRACKER_NAMES, make_tracker
 from dynamics import Control
 from dynamics.frames import ego_to_world
+from learned.dataset import observation_batch
 from learned.model import HydraModel
 from learned.pi_dp import SAMPLERS, decode_actions
-from learned.policies import SAFE_CONTROL, LearnedPolicy, observation_batch
 from learned.schema import TRAJ_DT, TRAJ_STEPS
+from planner.branches import SAFE_CONTROL, LearnedPolicy
 from planner.guard import GuardConfig, guard_control
-from planner.policy import EpisodeContext, PolicyOutput
 from planner.refinement import (
     POLICY_HZ,
     RefinementConfig,
     RefinementResult,
+    default_models,
     refine,
     to_policy_rate,
 )
 from sim.observation import Observation
+from sim.policy import EpisodeContext, PolicyOutput
 
 TRAJ_TIMES = TRAJ_DT * np.arange(1, TRAJ_STEPS + 1)
 """Times [s] of pi_traj's waypoints."""
@@ -103,28 +111,6 @@ def all_finite(array: np.ndarray | None) -> bool:
     return array is not None and bool(np.isfinite(array).all())
 
 
-class ModelPolicy(LearnedPolicy):
-    """A learned policy built from a checkpoint directory or from a model in memory."""
-
-    def __init__(
-        self, checkpoint: str | os.PathLike | None = None, model: HydraModel | None = None
-    ) -> None:
-        if model is None:
-            super().__init__(checkpoint)
-        else:
-            if not isinstance(model, HydraModel):
-                raise ValueError(f"model must be a HydraModel, got {type(model).__name__}")
-            self.model, self.record = model.eval(), {}
-
-    def _trajectory(self, scene) -> tuple[int, np.ndarray]:
-        index, traj = self.model.pi_traj.select(self.model.pi_traj(*scene))
-        return int(index[0]), traj[0].numpy().astype(float)
-
-    def _controls(self, scene) -> np.ndarray:
-        decoded = self.model.pi_ctrl.decode(self.model.pi_ctrl(*scene))
-        return decoded["controls"][0].numpy().astype(float)
-
-
 def control_decoder_proposals(decoded: dict, count: int, horizon: int) -> np.ndarray:
     """Top-``count`` control tuples of pi_ctrl's first step, each held for ``horizon`` steps.
 
@@ -167,29 +153,144 @@ def control_decoder_proposals(decoded: dict, count: int, horizon: int) -> np.nda
     return np.repeat(chosen[:, None, :], horizon, axis=1)
 
 
-class ProposalSampling:
-    """pi_dp sampling with run-time overrides of N, the sampler and its number of steps.
+TRACKER_POLICY_NAMES = {"lqr": "traj+lqr", "mpc-osqp": "traj+mpc"}
+"""Named policies of :class:`TrajectoryTrackerPolicy` per tracker."""
 
-    The model (possibly shared through the checkpoint cache) is not changed: an overridden
-    sampler is a scheduler of this policy's own, rebuilt from the model's schedule with
-    :meth:`DiffusionPolicyConfig.make_scheduler`, and swapped in only for the call.
+T_BRAKE_RULES = ("tracker", "tcp")
+"""How T's candidate votes to brake under another tracker than the PID (``t_brake``)."""
+
+PROPOSAL_SOURCES = ("dp", "ctrl")
+"""Where the N proposals come from: pi_dp, or pi_ctrl's top-N first-step tuples."""
+
+
+def _positive_int_or_none(name: str, value: object) -> None:
+    if value is None:
+        return
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+        raise ValueError(f"{name} must be a positive integer or None, got {value!r}")
+
+
+@dataclass(frozen=True)
+class SamplerConfig:
+    """Run-time settings of pi_dp's sampling; ``None`` keeps the checkpoint's value.
+
+    Parameters
+    ----------
+    num_proposals : int, optional
+        N.
+    sampler : {"ddim", "ddpm"}, optional
+        The diffusers scheduler.
+    inference_steps : int, optional
+        Denoising steps (at most the checkpoint's training steps, checked when a policy is
+        built on a checkpoint).
+    """
+
+    num_proposals: int | None = None
+    sampler: str | None = None
+    inference_steps: int | None = None
+
+    def __post_init__(self) -> None:
+        _positive_int_or_none("num_proposals", self.num_proposals)
+        _positive_int_or_none("inference_steps", self.inference_steps)
+        if self.sampler is not None and self.sampler not in SAMPLERS:
+            raise ValueError(f"sampler must be one of {SAMPLERS}, got {self.sampler!r}")
+
+    def overrides(self) -> dict:
+        """Return the settings that are given, as ``DiffusionPolicyConfig`` keywords."""
+        return {k: v for k, v in dataclasses.asdict(self).items() if v is not None}
+
+
+@dataclass(frozen=True)
+class HydraNeXtConfig:
+    """Everything a :class:`HydraNeXtPolicy` does beyond its checkpoint; the default is shipped.
+
+    A variant (``hydranext@tau=3``, :mod:`planner.registry`) is ``dataclasses.replace`` of the
+    default, validated here once; :meth:`version` names it in the episode cache.
+
+    Parameters
+    ----------
+    refinement : RefinementConfig
+        Matching and ensembling (the paper's four candidates, tau = 2).
+    sampling : SamplerConfig
+        pi_dp's N, sampler and steps (the checkpoint's by default).
+    proposal_source : {"dp", "ctrl"}
+        Proposals from pi_dp, or pi_ctrl's top-N first-step tuples (the paper's ablation).
+    brake_threshold : float, optional
+        pi_ctrl's brake probability threshold in (0, 1); the checkpoint's calibrated one when
+        ``None``.
+    tracker : str
+        What turns T into its candidate control: ``"pid"``, the paper's TCP waypoint PID, or
+        any other tracker of :data:`controllers.registry.TRACKER_NAMES` fed T as a world-frame
+        reference (an extension; the candidate keeps the key ``"pid"`` in the refinement).
+        The shipped ``"lqr"`` follows T's curvature at every speed, where the TCP PID steers
+        about a third of what a junction turn at 5-9 m/s needs (docs/results.md, "T's
+        tracker").
+    t_brake : {"tracker", "tcp"}
+        How T's candidate votes to brake under another tracker than the PID: as that
+        tracker's control tuple says (``"tracker"``), or also whenever TCP's rule on T says so
+        (``"tcp"``: T's mean speed under 0.4 m/s or the car more than 10 % faster than it).
+    guard : GuardConfig or None
+        The collision guard on the final control (:mod:`planner.guard`, an extension: brake
+        when holding the control for a second hits an agent extrapolated at its observed
+        velocity and braking would not); ``None`` switches it off.
+    """
+
+    refinement: RefinementConfig = field(default_factory=RefinementConfig)
+    sampling: SamplerConfig = field(default_factory=SamplerConfig)
+    proposal_source: str = "dp"
+    brake_threshold: float | None = None
+    tracker: str = "lqr"
+    t_brake: str = "tracker"
+    guard: GuardConfig | None = field(default_factory=GuardConfig)
+
+    def __post_init__(self) -> None:
+        for name, kind in (("refinement", RefinementConfig), ("sampling", SamplerConfig)):
+            if not isinstance(getattr(self, name), kind):
+                raise ValueError(f"{name} must be a {kind.__name__}, got {getattr(self, name)!r}")
+        if self.guard is not None and not isinstance(self.guard, GuardConfig):
+            raise ValueError(f"guard must be a GuardConfig or None, got {self.guard!r}")
+        if self.proposal_source not in PROPOSAL_SOURCES:
+            raise ValueError(
+                f"proposal_source must be one of {PROPOSAL_SOURCES}, got {self.proposal_source!r}"
+            )
+        threshold = self.brake_threshold
+        if threshold is not None:
+            if isinstance(threshold, bool) or not isinstance(threshold, int | float):
+                raise ValueError(f"brake_threshold must be a number or None, got {threshold!r}")
+            if not 0.0 < threshold < 1.0:
+                raise ValueError(f"brake_threshold must lie in (0, 1), got {threshold!r}")
+        if self.tracker not in TRACKER_NAMES:
+            raise ValueError(
+                f"tracker must be one of {', '.join(TRACKER_NAMES)}, got {self.tracker!r}"
+            )
+        if self.t_brake not in T_BRAKE_RULES:
+            raise ValueError(f"t_brake must be one of {T_BRAKE_RULES}, got {self.t_brake!r}")
+
+    def to_dict(self) -> dict:
+        """Return a JSON-serialisable form (nested configs as dicts; the guard None when off)."""
+        return dataclasses.asdict(self)
+
+    def version(self) -> str:
+        """Return a short hash of :meth:`to_dict`: changes whenever a setting does."""
+        text = json.dumps(self.to_dict(), sort_keys=True)
+        return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+class ProposalSampling:
+    """pi_dp sampling with a :class:`SamplerConfig` applied, without changing the model.
+
+    The model (shared through the checkpoint cache) is never changed: an overridden sampler or
+    step count is a scheduler of this policy's own, built from the model's schedule with
+    :meth:`DiffusionPolicyConfig.make_scheduler` and passed to each sampling call.
     """
 
     model: HydraModel
 
-    def _setup_sampler(
-        self, num_proposals: int | None, sampler: str | None, inference_steps: int | None
-    ) -> None:
+    def _setup_sampler(self, sampling: SamplerConfig) -> None:
+        if not isinstance(sampling, SamplerConfig):
+            raise ValueError(f"sampling must be a SamplerConfig, got {sampling!r}")
         base = self.model.pi_dp.cfg
-        if sampler is not None and sampler not in SAMPLERS:
-            raise ValueError(f"sampler must be one of {SAMPLERS}, got {sampler!r}")
-        overrides = {
-            "num_proposals": num_proposals,
-            "sampler": sampler,
-            "inference_steps": inference_steps,
-        }
-        overrides = {k: v for k, v in overrides.items() if v is not None}
-        self.dp_config = dataclasses.replace(base, **overrides)  # validates the values
+        self.dp_config = dataclasses.replace(base, **sampling.overrides())  # validates them
         if (self.dp_config.sampler, self.dp_config.inference_steps) == (
             base.sampler,
             base.inference_steps,
@@ -215,7 +316,6 @@ class ProposalSampling:
 
     def _raw_proposals(self, scene) -> np.ndarray:
         """Return the N decoded proposals ``(N, horizon, 3)`` at pi_dp's rate (may hold NaN)."""
-        dp = self.model.pi_dp
         n = self.dp_config.num_proposals
         if getattr(self, "proposal_source", "dp") == "ctrl":
             ctrl = self.model.pi_ctrl
@@ -223,57 +323,27 @@ class ProposalSampling:
             decoded["throttle_bins"] = ctrl.cfg.throttle_bins
             decoded["steer_bins"] = ctrl.cfg.steer_bins
             return control_decoder_proposals(decoded, n, self.dp_config.horizon)
-        if self._scheduler is None:
-            actions = dp.sample(*scene, num_proposals=n, generator=self.generator)
-        else:
-            saved = dp.cfg, dp.sampler
-            dp.cfg, dp.sampler = self.dp_config, self._scheduler
-            try:
-                actions = dp.sample(*scene, num_proposals=n, generator=self.generator)
-            finally:
-                dp.cfg, dp.sampler = saved
+        actions = self.model.pi_dp.sample(
+            *scene, num_proposals=n, generator=self.generator, scheduler=self._scheduler
+        )
         return decode_actions(actions)[0].numpy().astype(float)
 
 
-class HydraNeXtPolicy(ProposalSampling, ModelPolicy):
+class HydraNeXtPolicy(ProposalSampling, LearnedPolicy):
     """The full system: pi_traj, pi_ctrl and pi_dp refined by matching and ensembling.
 
     Parameters
     ----------
+    config : HydraNeXtConfig, optional
+        The settings (:meth:`default_config` otherwise: the shipped planner for this class).
     checkpoint : path, optional
-        Checkpoint directory (see :func:`learned.policies.checkpoint_path`).
-    refinement : RefinementConfig, optional
-        Matching and ensemble settings (the class's default: all four candidates, tau = 2).
-    num_proposals : int, optional
-        N (the checkpoint's ``num_proposals`` otherwise).
-    sampler : {"ddim", "ddpm"}, optional
-        Diffusion sampler (the checkpoint's otherwise).
-    inference_steps : int, optional
-        Denoising steps (the checkpoint's otherwise).
+        Checkpoint directory (the shipped one by default).
     model : HydraModel, optional
         Use this model instead of loading a checkpoint (timing, tests).
-    proposal_source : {"dp", "ctrl"}
-        Proposals from pi_dp, or pi_ctrl's top-N first-step tuples (an ablation).
-    brake_threshold : float, optional
-        pi_ctrl's brake probability threshold in (0, 1) (the checkpoint's calibrated one
-        otherwise); the named policy takes it from :mod:`planner.tuning`.
-    trajectory_tracker : {"pid", "lqr", "mpc-osqp"}
-        What turns T into its candidate control: the paper's TCP waypoint PID, or a tracker
-        from :mod:`controllers` fed T as a world-frame reference (an extension; the candidate
-        keeps the key ``"pid"`` in the refinement).
-    t_brake : {"tracker", "tcp"}
-        How T's candidate votes to brake when another tracker than the PID tracks T: as that
-        tracker's control tuple says (``"tracker"``: a request nearer full braking than
-        coasting), or also whenever TCP's rule on T says so (``"tcp"``: T's mean speed under
-        0.4 m/s or the car more than 10 % faster than it), as PID(T) votes.
-    guard : bool
-        Check the final control with :mod:`planner.guard` (an extension): brake when holding it
-        for a second hits an agent extrapolated at its observed velocity and braking would not.
-    guard_config : planner.guard.GuardConfig, optional
-        The guard's horizon and margin.
 
     Attributes
     ----------
+    config : HydraNeXtConfig
     last : StepRecord or None
         The last step's intermediate results.
     """
@@ -281,58 +351,27 @@ class HydraNeXtPolicy(ProposalSampling, ModelPolicy):
     name = "hydranext"
 
     @classmethod
-    def default_refinement(cls) -> RefinementConfig:
-        """Refinement settings used when none are given."""
-        return RefinementConfig()
+    def default_config(cls) -> HydraNeXtConfig:
+        """Return the settings used when none are given (the shipped ``hydranext``)."""
+        return HydraNeXtConfig()
 
     def __init__(
         self,
+        config: HydraNeXtConfig | None = None,
         checkpoint: str | os.PathLike | None = None,
-        refinement: RefinementConfig | None = None,
-        num_proposals: int | None = None,
-        sampler: str | None = None,
-        inference_steps: int | None = None,
         model: HydraModel | None = None,
-        proposal_source: str = "dp",
-        brake_threshold: float | None = None,
-        trajectory_tracker: str = "pid",
-        t_brake: str = "tracker",
-        guard: bool = False,
-        guard_config: GuardConfig | None = None,
     ) -> None:
+        if config is None:
+            config = self.default_config()
+        if not isinstance(config, HydraNeXtConfig):
+            raise ValueError(f"config must be a HydraNeXtConfig, got {config!r}")
         super().__init__(checkpoint, model)
-        if not isinstance(guard, bool):
-            raise ValueError(f"guard must be a bool, got {guard!r}")
-        if guard_config is not None and not isinstance(guard_config, GuardConfig):
-            raise ValueError(f"guard_config must be a GuardConfig, got {guard_config!r}")
-        self.guard = guard
-        self.guard_config = guard_config or GuardConfig()
-        if t_brake not in T_BRAKE_RULES:
-            raise ValueError(f"t_brake must be one of {T_BRAKE_RULES}, got {t_brake!r}")
-        self.t_brake = t_brake
-        if trajectory_tracker not in TRAJECTORY_TRACKERS:
-            raise ValueError(
-                f"trajectory_tracker must be one of {TRAJECTORY_TRACKERS}, "
-                f"got {trajectory_tracker!r}"
-            )
-        if proposal_source not in ("dp", "ctrl"):
-            raise ValueError(f"proposal_source must be 'dp' or 'ctrl', got {proposal_source!r}")
-        self.brake_threshold = brake_threshold
-        self._ctrl_cfg = None  # pi_ctrl's config with this policy's threshold, swapped in per call
-        if brake_threshold is not None:
-            self._ctrl_cfg = dataclasses.replace(  # validates the value
-                self.model.pi_ctrl.cfg, brake_threshold=brake_threshold
-            )
-        self.proposal_source = proposal_source
-        if refinement is None:
-            refinement = self.default_refinement()
-        if not isinstance(refinement, RefinementConfig):
-            raise ValueError(f"refinement must be a RefinementConfig, got {refinement!r}")
-        self.refinement = refinement
-        self._setup_sampler(num_proposals, sampler, inference_steps)
+        self.config = config
+        self.refinement = config.refinement
+        self.proposal_source = config.proposal_source
+        self._setup_sampler(config.sampling)
         self.pid = PIDTracker()
-        self.trajectory_tracker = trajectory_tracker
-        self._tracker = None if trajectory_tracker == "pid" else make_tracker(trajectory_tracker)
+        self._tracker = None if config.tracker == "pid" else make_tracker(config.tracker)
         self.last: StepRecord | None = None
 
     def reset(self, context: EpisodeContext) -> None:
@@ -344,19 +383,10 @@ class HydraNeXtPolicy(ProposalSampling, ModelPolicy):
         self.last = None
 
     def _controls(self, scene) -> np.ndarray:
-        """pi_ctrl's tuples, with this policy's brake threshold if it has one.
-
-        The (possibly shared) model keeps its own config: the override is swapped in for the
-        call only, as :class:`ProposalSampling` does for the sampler.
-        """
-        if self._ctrl_cfg is None:
-            return super()._controls(scene)
+        """pi_ctrl's tuples, at this policy's brake threshold (the checkpoint's by default)."""
         ctrl = self.model.pi_ctrl
-        saved, ctrl.cfg = ctrl.cfg, self._ctrl_cfg
-        try:
-            return super()._controls(scene)
-        finally:
-            ctrl.cfg = saved
+        decoded = ctrl.decode(ctrl(*scene), brake_threshold=self.config.brake_threshold)
+        return decoded["controls"][0].numpy().astype(float)
 
     # ------------------------------------------------------------------ branches
     def _branch(self, name: str, fn, fallbacks: list[str], timings: dict, key: str):
@@ -413,7 +443,7 @@ class HydraNeXtPolicy(ProposalSampling, ModelPolicy):
                 props = props[good] if good.any() else None
 
         pid = None
-        t_name = "PID(T)" if self._tracker is None else f"{self.trajectory_tracker}(T)"
+        t_name = "PID(T)" if self._tracker is None else f"{self.config.tracker}(T)"
         if traj is not None:
             pid = self._branch(
                 t_name,
@@ -472,10 +502,8 @@ class HydraNeXtPolicy(ProposalSampling, ModelPolicy):
         self, record: StepRecord, observation: Observation, speed: float, info: dict
     ) -> StepRecord:
         """Apply the collision guard to ``record.control`` when it is on (reason in ``info``)."""
-        if not self.guard:
+        if self.config.guard is None:
             return record
-        from planner.refinement import default_models
-
         actuation, bicycle = default_models()
         start = time.perf_counter()
         try:
@@ -484,7 +512,7 @@ class HydraNeXtPolicy(ProposalSampling, ModelPolicy):
                 observation.agents,
                 observation.agent_mask,
                 speed,
-                self.guard_config,
+                self.config.guard,
                 actuation,
                 bicycle,
             )
@@ -504,11 +532,11 @@ class HydraNeXtPolicy(ProposalSampling, ModelPolicy):
             return self.pid.control_from_waypoints(traj, speed)
         state = np.asarray(observation.ego_state, dtype=float)
         control, info = track_reference(
-            self._tracker, state, trajectory_reference(traj, state), self.trajectory_tracker
+            self._tracker, state, trajectory_reference(traj, state), self.config.tracker
         )
         if "fallback" in info:
             raise RuntimeError(info["fallback"])
-        if self.t_brake == "tcp" and not control.brake:
+        if self.config.t_brake == "tcp" and not control.brake:
             if self.pid.brakes(self.pid.desired_speed(traj), speed):  # as PID(T) reads T
                 return Control(1, 0.0, control.steer)
         return control
@@ -523,40 +551,36 @@ class HydraNeXtPolicy(ProposalSampling, ModelPolicy):
 class TrajectoryControlPolicy(HydraNeXtPolicy):
     """The two-branch ensemble: PID(T) and C^1, braking when either brakes (tau = 1).
 
-    Same parameters as :class:`HydraNeXtPolicy`; pi_dp is not run.
+    Same parameters as :class:`HydraNeXtPolicy`; pi_dp is not run. T is tracked by the
+    paper's TCP PID and there is no collision guard, as in the paper's two-branch row.
     """
 
     name = "traj+ctrl"
 
     @classmethod
-    def default_refinement(cls) -> RefinementConfig:
-        """Use PID(T) and C^1 with tau = 1."""
-        return RefinementConfig(tau=1, candidates=("pid", "ctrl"))
+    def default_config(cls) -> HydraNeXtConfig:
+        """Use PID(T) and C^1 with tau = 1, without the guard."""
+        refinement = RefinementConfig(tau=1, candidates=("pid", "ctrl"))
+        return HydraNeXtConfig(refinement=refinement, tracker="pid", guard=None)
 
 
 class DiffusionTrajectoryPolicy(HydraNeXtPolicy):
     """The first control of the proposal nearest to T, alone (the paper's matched pi_dp row).
 
     Same parameters as :class:`HydraNeXtPolicy`; by default the tuple is applied unchanged (no
-    throttle clip, no turn cap) and pi_ctrl is not run.
+    throttle clip, no turn cap), pi_ctrl is not run and there is no collision guard. PID(T)
+    is computed only as the fallback when the matching fails.
     """
 
     name = "dp-traj"
 
     @classmethod
-    def default_refinement(cls) -> RefinementConfig:
-        """Use the ``dp_traj`` candidate alone, unclipped."""
-        return RefinementConfig(
+    def default_config(cls) -> HydraNeXtConfig:
+        """Use the ``dp_traj`` candidate alone, unclipped, without the guard."""
+        refinement = RefinementConfig(
             tau=1, candidates=("dp_traj",), throttle_clip=(0.0, 1.0), turn_throttle_cap=None
         )
-
-
-TRACKER_POLICY_NAMES = {"lqr": "traj+lqr", "mpc-osqp": "traj+mpc"}
-TRAJECTORY_TRACKERS = ("pid", "lqr", "mpc-osqp")
-"""What :class:`HydraNeXtPolicy` may turn T into its candidate control with."""
-
-T_BRAKE_RULES = ("tracker", "tcp")
-"""How T's candidate votes to brake under another tracker than the PID (``t_brake``)."""
+        return HydraNeXtConfig(refinement=refinement, tracker="pid", guard=None)
 
 
 def track_reference(
@@ -586,7 +610,7 @@ def trajectory_reference(traj: np.ndarray, state: np.ndarray) -> ReferenceTrajec
     return ReferenceTrajectory.from_waypoints(TRAJ_TIMES[: traj.shape[0]], world, start=state)
 
 
-class TrajectoryTrackerPolicy(ModelPolicy):
+class TrajectoryTrackerPolicy(LearnedPolicy):
     """pi_traj's T tracked by a named tracker from :mod:`controllers`.
 
     T becomes a world-frame reference (waypoints 0.5 s apart from the current pose, the current

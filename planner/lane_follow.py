@@ -8,8 +8,8 @@ import numpy as np
 
 from controllers.base import ReferenceTrajectory, Tracker
 from controllers.registry import make_tracker
-from planner.policy import EpisodeContext, Policy, PolicyOutput
 from sim.observation import Observation
+from sim.policy import EpisodeContext, Policy, PolicyOutput
 
 
 def route_reference(

@@ -29,19 +29,20 @@ import torch
 from controllers.base import ReferenceTrajectory
 from controllers.registry import make_tracker
 from dynamics.frames import ego_to_world
+from learned.dataset import observation_batch
 from learned.model import HydraModel
-from learned.policies import observation_batch
 from learned.schema import POLICY_DT
+from planner.branches import LearnedPolicy
 from planner.hydranext import (
-    ModelPolicy,
     ProposalSampling,
+    SamplerConfig,
     all_finite,
     track_reference,
     trajectory_reference,
 )
-from planner.policy import EpisodeContext, PolicyOutput
 from planner.refinement import MATCHING, distances_to_trajectory, rollout_batch
 from sim.observation import Observation
+from sim.policy import EpisodeContext, PolicyOutput
 
 SOLVERS = ("mpc-osqp", "mpc-casadi")
 TARGETS = ("trajectory", "matched")
@@ -56,7 +57,7 @@ def rollout_reference(rollout: np.ndarray, state: np.ndarray) -> ReferenceTrajec
     return ReferenceTrajectory.from_states(POLICY_DT * np.arange(rollout.shape[0]), world)
 
 
-class MPCProjectionPolicy(ProposalSampling, ModelPolicy):
+class MPCProjectionPolicy(ProposalSampling, LearnedPolicy):
     """Project T (or the matched proposal's rollout) with an MPC and apply its first control.
 
     Parameters
@@ -68,8 +69,8 @@ class MPCProjectionPolicy(ProposalSampling, ModelPolicy):
     checkpoint : path, optional
     matching : {"trajectory", "release"}
         Distance used to pick the matched proposal.
-    num_proposals, sampler, inference_steps : optional
-        pi_dp overrides, as in :class:`planner.hydranext.HydraNeXtPolicy`.
+    sampling : SamplerConfig, optional
+        pi_dp's N, sampler and steps (the checkpoint's by default).
     model : HydraModel, optional
         Use this model instead of loading a checkpoint.
     **tracker_kwargs
@@ -82,9 +83,7 @@ class MPCProjectionPolicy(ProposalSampling, ModelPolicy):
         target: str = "trajectory",
         checkpoint: str | os.PathLike | None = None,
         matching: str = "trajectory",
-        num_proposals: int | None = None,
-        sampler: str | None = None,
-        inference_steps: int | None = None,
+        sampling: SamplerConfig | None = None,
         model: HydraModel | None = None,
         **tracker_kwargs,
     ) -> None:
@@ -98,7 +97,7 @@ class MPCProjectionPolicy(ProposalSampling, ModelPolicy):
         self.solver, self.target, self.matching = solver, target, matching
         self.tracker = make_tracker(solver, **tracker_kwargs)
         self.name = "mpc-projection" if target == "trajectory" else "mpc-projection-matched"
-        self._setup_sampler(num_proposals, sampler, inference_steps)
+        self._setup_sampler(SamplerConfig() if sampling is None else sampling)
         self.last: dict | None = None
 
     def reset(self, context: EpisodeContext) -> None:

@@ -1,154 +1,173 @@
-"""Named policies, so that ``hydranext eval --policy NAME`` and notebooks build them by name."""
+"""Named policies, so that ``hydranext eval --policy NAME`` and notebooks build them by name.
+
+``hydranext`` also takes variants, ``hydranext@key=value,...`` (:data:`VARIANT_KEYS`): each
+setting replaces one field of the shipped :class:`~planner.hydranext.HydraNeXtConfig` (after
+the tuning file's tau and brake threshold, :mod:`planner.tuning`), and the result is validated
+once, by the config itself. :func:`policy_version` names what a policy's episodes depend on
+beyond its name and code: the checkpoint's hashes and, for the Hydra-NeXt policies, a hash of
+the whole config.
+"""
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
+import json
+import os
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
-from planner.policy import Policy
-
-
-def _idm() -> Policy:
-    from planner.idm import IDMPolicy
-
-    return IDMPolicy()
-
-
-def _lane(tracker: str) -> Callable[[], Policy]:
-    def build() -> Policy:
-        from planner.lane_follow import LaneFollowPolicy
-
-        return LaneFollowPolicy(tracker)
-
-    return build
-
-
-def _expert() -> Policy:
-    from planner.expert import ExpertPolicy
-
-    return ExpertPolicy()
-
-
-def _learned(kind: str) -> Callable[[], Policy]:
-    def build() -> Policy:
-        from learned import policies
-        from planner import hydranext, mpc_projection
-
-        builders: dict[str, Callable[[], Policy]] = {
-            "traj+pid": policies.TrajectoryPIDPolicy,
-            "ctrl": policies.ControlDecoderPolicy,
-            "dp-rand": policies.DiffusionRandomPolicy,
-            "dp-traj": hydranext.DiffusionTrajectoryPolicy,
-            "traj+ctrl": hydranext.TrajectoryControlPolicy,
-            "traj+lqr": lambda: hydranext.TrajectoryTrackerPolicy("lqr"),
-            "traj+mpc": lambda: hydranext.TrajectoryTrackerPolicy("mpc-osqp"),
-            "mpc-projection": lambda: mpc_projection.MPCProjectionPolicy("mpc-osqp"),
-            "mpc-projection-matched": lambda: mpc_projection.MPCProjectionPolicy(
-                "mpc-osqp", target="matched"
-            ),
-            "hydranext": lambda: _variant({}),
-        }
-        return builders[kind]()
-
-    return build
-
-
-LEARNED_POLICIES: tuple[str, ...] = (
-    "traj+pid",
-    "traj+lqr",
-    "traj+mpc",
-    "ctrl",
-    "dp-rand",
-    "dp-traj",
-    "traj+ctrl",
-    "mpc-projection",
-    "mpc-projection-matched",
-    "hydranext",
+from learned.checkpoint import CONFIG_NAME, checkpoint_path
+from planner.branches import ControlDecoderPolicy, DiffusionRandomPolicy, TrajectoryPIDPolicy
+from planner.expert import ExpertPolicy
+from planner.guard import GuardConfig
+from planner.hydranext import (
+    DiffusionTrajectoryPolicy,
+    HydraNeXtConfig,
+    HydraNeXtPolicy,
+    TrajectoryControlPolicy,
+    TrajectoryTrackerPolicy,
 )
-"""Policies that load the checkpoint (``learned.policies.checkpoint_path``)."""
+from planner.idm import IDMPolicy
+from planner.lane_follow import LaneFollowPolicy
+from planner.mpc_projection import MPCProjectionPolicy
+from planner.tuning import load_tuning
+from sim.policy import Policy
 
+Checkpoint = str | os.PathLike | None
+Builder = Callable[[Checkpoint], Policy]
 
-POLICIES: dict[str, Callable[[], Policy]] = {
-    "idm": _idm,
-    "lane-pid": _lane("pid"),
-    "lane-lqr": _lane("lqr"),
-    "lane-mpc": _lane("mpc-osqp"),
-    "expert": _expert,
-    **{name: _learned(name) for name in LEARNED_POLICIES},
+RULE_BASED: dict[str, Builder] = {
+    "idm": lambda checkpoint: IDMPolicy(),
+    "lane-pid": lambda checkpoint: LaneFollowPolicy("pid"),
+    "lane-lqr": lambda checkpoint: LaneFollowPolicy("lqr"),
+    "lane-mpc": lambda checkpoint: LaneFollowPolicy("mpc-osqp"),
+    "expert": lambda checkpoint: ExpertPolicy(),
 }
+"""Policies that read no checkpoint."""
 
+LEARNED: dict[str, Builder] = {
+    "traj+pid": TrajectoryPIDPolicy,
+    "traj+lqr": lambda checkpoint: TrajectoryTrackerPolicy("lqr", checkpoint),
+    "traj+mpc": lambda checkpoint: TrajectoryTrackerPolicy("mpc-osqp", checkpoint),
+    "ctrl": ControlDecoderPolicy,
+    "dp-rand": DiffusionRandomPolicy,
+    "dp-traj": lambda checkpoint: DiffusionTrajectoryPolicy(checkpoint=checkpoint),
+    "traj+ctrl": lambda checkpoint: TrajectoryControlPolicy(checkpoint=checkpoint),
+    "mpc-projection": lambda checkpoint: MPCProjectionPolicy("mpc-osqp", checkpoint=checkpoint),
+    "mpc-projection-matched": lambda checkpoint: MPCProjectionPolicy(
+        "mpc-osqp", target="matched", checkpoint=checkpoint
+    ),
+    "hydranext": lambda checkpoint: HydraNeXtPolicy(hydranext_config({}), checkpoint),
+}
+"""Policies that load a checkpoint (the shipped one unless one is named)."""
+
+LEARNED_POLICIES: tuple[str, ...] = tuple(LEARNED)
+POLICIES: dict[str, Builder] = {**RULE_BASED, **LEARNED}
 POLICY_NAMES: tuple[str, ...] = tuple(POLICIES)
+
+_HYDRANEXT_CONFIGS: dict[str, Callable[[], HydraNeXtConfig]] = {
+    "traj+ctrl": TrajectoryControlPolicy.default_config,
+    "dp-traj": DiffusionTrajectoryPolicy.default_config,
+}
+"""The fixed configs of the named Hydra-NeXt ablations (``hydranext`` itself: a variant)."""
+
+
+def _on_off(value: str) -> bool:
+    if value not in ("on", "off"):
+        raise ValueError("must be on or off")
+    return value == "on"
 
 
 def _checkpoint_dir(value: str) -> str:
-    """Check a ``ckpt=`` value: a non-empty directory (its checkpoint is checked on build)."""
     if not value:
         raise ValueError("empty checkpoint directory")
     return value
 
 
-def _int_in(low: int, high: int | None = None) -> Callable[[str], int]:
-    """Return a converter to an integer in ``[low, high]`` (no upper bound for ``None``)."""
+def _refinement(name: str) -> Callable[[HydraNeXtConfig, object], HydraNeXtConfig]:
+    def apply(config: HydraNeXtConfig, value: object) -> HydraNeXtConfig:
+        refinement = dataclasses.replace(config.refinement, **{name: value})
+        return dataclasses.replace(config, refinement=refinement)
 
-    def convert(value: str) -> int:
-        number = int(value)
-        if number < low or (high is not None and number > high):
-            upper = "" if high is None else f" and <= {high}"
-            raise ValueError(f"must be >= {low}{upper}")
-        return number
-
-    return convert
+    return apply
 
 
-def _one_of(*choices: str) -> Callable[[str], str]:
-    """Return a converter that accepts only ``choices``."""
+def _sampling(name: str) -> Callable[[HydraNeXtConfig, object], HydraNeXtConfig]:
+    def apply(config: HydraNeXtConfig, value: object) -> HydraNeXtConfig:
+        sampling = dataclasses.replace(config.sampling, **{name: value})
+        return dataclasses.replace(config, sampling=sampling)
 
-    def convert(value: str) -> str:
-        if value not in choices:
-            raise ValueError(f"must be one of {', '.join(choices)}")
-        return value
-
-    return convert
+    return apply
 
 
-def _probability(value: str) -> float:
-    """Convert ``value`` to a float strictly between 0 and 1."""
-    number = float(value)
-    if not 0.0 < number < 1.0:
-        raise ValueError("must lie in (0, 1)")
-    return number
+def _field(name: str) -> Callable[[HydraNeXtConfig, object], HydraNeXtConfig]:
+    def apply(config: HydraNeXtConfig, value: object) -> HydraNeXtConfig:
+        return dataclasses.replace(config, **{name: value})
+
+    return apply
 
 
-VARIANT_KEYS: dict[str, Callable[[str], object]] = {
-    "tau": _int_in(1, 4),
-    "n": _int_in(1),
-    "sampler": _one_of("ddim", "ddpm"),
-    "steps": _int_in(1),
-    "matching": _one_of("trajectory", "release"),
-    "proposals": _one_of("dp", "ctrl"),
-    "brake": _probability,
-    "ckpt": _checkpoint_dir,
-    "tracker": _one_of("pid", "lqr", "mpc"),
-    "tbrake": _one_of("tracker", "tcp"),
-    "guard": _one_of("on", "off"),
+def _guard(config: HydraNeXtConfig, on: object) -> HydraNeXtConfig:
+    guard = (config.guard or GuardConfig()) if on else None
+    return dataclasses.replace(config, guard=guard)
+
+
+@dataclass(frozen=True)
+class VariantKey:
+    """One ``key=value`` of a ``hydranext@...`` variant.
+
+    Attributes
+    ----------
+    parse : callable
+        Turns the text into a value (raising ``ValueError``).
+    apply : callable or None
+        Returns the config with the value set (its own validation then checks it); ``None``
+        for ``ckpt``, which names the checkpoint rather than a setting.
+    help : str
+    """
+
+    parse: Callable[[str], object]
+    apply: Callable[[HydraNeXtConfig, object], HydraNeXtConfig] | None
+    help: str
+
+
+VARIANT_KEYS: dict[str, VariantKey] = {
+    "tau": VariantKey(int, _refinement("tau"), "brake votes that make the ensemble brake"),
+    "n": VariantKey(int, _sampling("num_proposals"), "N, pi_dp's proposals"),
+    "sampler": VariantKey(str, _sampling("sampler"), "pi_dp's scheduler: ddim or ddpm"),
+    "steps": VariantKey(int, _sampling("inference_steps"), "pi_dp's denoising steps"),
+    "matching": VariantKey(
+        str, _refinement("matching"), "matching distance: trajectory or release"
+    ),
+    "proposals": VariantKey(
+        str, _field("proposal_source"), "dp (pi_dp) or ctrl (pi_ctrl's top-N tuples)"
+    ),
+    "brake": VariantKey(float, _field("brake_threshold"), "pi_ctrl's brake threshold"),
+    "tracker": VariantKey(
+        str, _field("tracker"), "T's tracker, a controllers.registry name (pid: TCP's)"
+    ),
+    "tbrake": VariantKey(str, _field("t_brake"), "T's brake vote: tracker or tcp"),
+    "guard": VariantKey(_on_off, _guard, "the collision guard: on or off"),
+    "ckpt": VariantKey(_checkpoint_dir, None, "checkpoint directory (no commas)"),
 }
-"""Settings a ``hydranext@key=value,...`` variant may change (ablations): brake votes, number of
-proposals, diffusion sampler and its steps, matching distance, where proposals come from
-(``dp``: the diffusion policy, ``ctrl``: the control decoder's top-N tuples), pi_ctrl's brake
-probability threshold, what tracks T for its candidate (``tracker=pid``, the paper's; ``lqr``
-or ``mpc``: the OSQP MPC), how T's candidate votes to brake under such a tracker (``tbrake=
-tracker``, its control tuple; ``tcp``: also by TCP's brake rule on T, as PID(T) votes), the
-collision guard on the final control (``guard=on``, :mod:`planner.guard`), and the checkpoint
-directory (``ckpt=checkpoints/freq-2-2``: relative to
-the working directory, without commas; its weights' SHA-256 is the variant's
-:func:`policy_version`, so cached episodes of another checkpoint are recomputed). ``tau`` and
-``brake`` default to the tuning file (:mod:`planner.tuning`), ``ckpt`` to
-:func:`learned.policies.checkpoint_path`, the others to the checkpoint and
-:class:`RefinementConfig`."""
+"""Settings a ``hydranext@key=value,...`` variant may change (the ablations). ``tau`` and
+``brake`` default to the tuning file (:mod:`planner.tuning`), ``ckpt`` to the run's checkpoint
+(the shipped one unless ``--checkpoint`` names another), the others to the shipped
+:class:`~planner.hydranext.HydraNeXtConfig` and the checkpoint."""
+
+
+def _apply(config: HydraNeXtConfig, settings: dict) -> HydraNeXtConfig:
+    for key, value in settings.items():
+        apply = VARIANT_KEYS[key].apply
+        if apply is not None:
+            config = apply(config, value)
+    return config
 
 
 def parse_policy_name(name: str) -> tuple[str, dict]:
-    """Split ``name`` into a registered policy and its variant settings.
+    """Split ``name`` into a registered policy and its variant settings, validated.
 
     ``"hydranext@tau=1,n=5"`` gives ``("hydranext", {"tau": 1, "n": 5})``; a plain name gives
     an empty dict.
@@ -157,7 +176,7 @@ def parse_policy_name(name: str) -> tuple[str, dict]:
     ------
     ValueError
         For an unknown policy, a variant of a policy other than ``hydranext``, an unknown key
-        or a value of the wrong type; the message names it.
+        or a value the config refuses; the message names it.
     """
     base, at, spec = str(name).partition("@")
     if base not in POLICIES:
@@ -180,7 +199,8 @@ def parse_policy_name(name: str) -> tuple[str, dict]:
         if key in settings:
             raise ValueError(f"variant setting {key!r} given twice in {name!r}")
         try:
-            settings[key] = VARIANT_KEYS[key](value.strip())
+            settings[key] = VARIANT_KEYS[key].parse(value.strip())
+            _apply(HydraNeXtConfig(), {key: settings[key]})
         except ValueError as exc:
             raise ValueError(f"bad value for {key!r} in {name!r}: {value!r} ({exc})") from exc
     return base, settings
@@ -206,131 +226,92 @@ def split_policy_list(text: str) -> list[str]:
     return names
 
 
-_TRACKER_NAMES = {"pid": "pid", "lqr": "lqr", "mpc": "mpc-osqp"}
-DEFAULT_TRACKER = "lqr"
-"""T's tracker in ``hydranext`` unless ``@tracker=`` says otherwise.
+def hydranext_config(settings: dict) -> HydraNeXtConfig:
+    """Return the config of ``hydranext@settings``: the shipped one, the tuning file, then these.
 
-The paper tracks T with TCP's PID (``hydranext@tracker=pid`` is that exact candidate set). Our
-port of that PID steers a third of what a junction turn at 5-9 m/s needs (it reads the
-heading angle to a waypoint 4-5 m ahead with gains made for CARLA's wheelbase and steering
-range); raising its gain 2.7-fold fixes the turns and overshoots the motorway lane changes.
-The LQR tracker follows T's curvature at every speed. Chosen on closed-loop validation seeds
-(5000-5003, not the evaluation range): docs/results.md, "T's tracker".
-"""
-
-
-DEFAULT_GUARD = "on"
-"""Whether ``hydranext`` runs the collision guard (:mod:`planner.guard`) unless ``@guard=`` says.
-
-Not in the paper (``hydranext@tracker=pid,guard=off`` is the paper's system to the letter). On
-the validation seeds 5000-5007 (88 episodes, not the evaluation range) it turned two failures
-into successes and no success into a failure (89.7 DS / 80.7 % against 88.4 / 78.4 %):
-docs/results.md, "The collision guard".
-"""
-
-
-def _variant(settings: dict) -> Policy:
-    """Build ``hydranext`` with the tuning file's tau and brake threshold, ``settings`` first."""
-    from planner.hydranext import HydraNeXtPolicy
-    from planner.refinement import RefinementConfig
-    from planner.tuning import load_tuning
-
-    checkpoint = settings.get("ckpt")
-    if checkpoint is not None and not (Path(checkpoint) / "config.json").is_file():
-        raise ValueError(
-            f"hydranext@ckpt={checkpoint}: no checkpoint in {checkpoint!r}; create it with "
-            f"`hydranext train --data data/train --out {checkpoint}` (with --ctrl-hz / --dp-hz "
-            "for the frequency study, see `hydranext ablate frequency --help`)"
-        )
-    tuning = load_tuning()
-    refinement = RefinementConfig(
-        tau=settings.get("tau", tuning.tau), matching=settings.get("matching", "trajectory")
-    )
-    return HydraNeXtPolicy(
-        checkpoint=checkpoint,
-        refinement=refinement,
-        num_proposals=settings.get("n"),
-        sampler=settings.get("sampler"),
-        inference_steps=settings.get("steps"),
-        proposal_source=settings.get("proposals", "dp"),
-        brake_threshold=settings.get("brake", tuning.brake_threshold),
-        trajectory_tracker=_TRACKER_NAMES[settings.get("tracker", DEFAULT_TRACKER)],
-        t_brake=settings.get("tbrake", "tracker"),
-        guard=settings.get("guard", DEFAULT_GUARD) == "on",
-    )
-
-
-def _tuning_version(settings: dict) -> str:
-    """Return the tuned settings ``hydranext@settings`` uses that differ from the defaults.
-
-    Empty when the tuning file leaves the policy as it was before the file existed (tau 2,
-    the checkpoint's threshold), so that cached episodes of that behaviour stay valid.
+    Parameters
+    ----------
+    settings : dict
+        Parsed variant settings (:func:`parse_policy_name`).
     """
-    from planner.tuning import load_tuning
-
     tuning = load_tuning()
-    parts = []
-    if "tau" not in settings and tuning.tau != 2:
-        parts.append(f"tau={tuning.tau}")
-    if "brake" not in settings and tuning.brake_threshold is not None:
-        parts.append(f"brake={tuning.brake_threshold}")
-    return f"+tuning({','.join(parts)})" if parts else ""
+    config = _apply(HydraNeXtConfig(), {"tau": tuning.tau})
+    config = dataclasses.replace(config, brake_threshold=tuning.brake_threshold)
+    return _apply(config, settings)
 
 
-def _defaults_version(settings: dict) -> str:
-    """Name the default T-tracker and guard when ``hydranext@settings`` takes them.
-
-    Both defaults changed after episodes had been cached under the old ones (PID(T), no guard).
-    """
-    version = "" if "tracker" in settings else f"+tracker({DEFAULT_TRACKER})"
-    if "guard" not in settings and DEFAULT_GUARD == "on":
-        version += "+guard(on)"
-    return version
+def policy_config(name: str) -> HydraNeXtConfig | None:
+    """Return the :class:`HydraNeXtConfig` policy ``name`` runs, or None if it has none."""
+    base, settings = parse_policy_name(name)
+    if base == "hydranext":
+        return hydranext_config(settings)
+    builder = _HYDRANEXT_CONFIGS.get(base)
+    return None if builder is None else builder()
 
 
-def policy_version(name: str) -> str:
-    """Return what ``name``'s behaviour depends on beyond its code: the checkpoint's hashes.
+def _checkpoint_of(settings: dict, checkpoint: Checkpoint) -> Checkpoint:
+    return settings.get("ckpt", checkpoint)
 
-    The weights' SHA-256 and a hash of the model config (which holds the calibrated brake
-    threshold and inference-score weights, changed by ``hydranext calibrate``).
 
-    Empty for rule-based policies and when no checkpoint exists yet (building the policy then
-    fails with the message that says how to train one). ``hydranext`` and its variants add the
-    tuned settings they take from the tuning file when these are not the defaults, and the
-    default T-tracker and collision guard when they take them.
+def policy_version(name: str, checkpoint: Checkpoint = None) -> str:
+    """Return what ``name``'s behaviour depends on beyond its code.
+
+    For a learned policy: the checkpoint weights' SHA-256, a hash of its model config (which
+    holds the calibrated brake threshold and inference-score weights, changed by ``hydranext
+    calibrate``) and, for the Hydra-NeXt policies, :meth:`HydraNeXtConfig.version` (every
+    setting, the tuning file's included). Empty for rule-based policies and when no checkpoint
+    exists yet (building the policy then fails with the message that says how to train one).
+
+    Parameters
+    ----------
+    name : str
+        A registered policy name, with its variant.
+    checkpoint : path, optional
+        The run's checkpoint (the shipped one by default); ``@ckpt=`` overrides it.
     """
     base, settings = parse_policy_name(name)
-    if base not in LEARNED_POLICIES:
+    if base not in LEARNED:
         return ""
-    import hashlib
-    import json
-
-    from learned.policies import checkpoint_path
-
-    config = checkpoint_path(settings.get("ckpt")) / "config.json"
+    config_file = checkpoint_path(_checkpoint_of(settings, checkpoint)) / CONFIG_NAME
     try:
-        record = json.loads(config.read_text())
+        record = json.loads(config_file.read_text())
     except (OSError, ValueError):
         return ""
     sha = str(record.get("weights_sha256", ""))
-    # the calibrated brake threshold and score weights live in the config, not the weights
     model = json.dumps(record.get("model", {}), sort_keys=True).encode()
     version = f"{sha}+model-{hashlib.sha256(model).hexdigest()[:12]}"
-    if base != "hydranext":
-        return version
-    return version + _tuning_version(settings) + _defaults_version(settings)
+    config = policy_config(name)
+    return version if config is None else f"{version}+config-{config.version()}"
 
 
-def make_policy(name: str) -> Policy:
+def make_policy(name: str, checkpoint: Checkpoint = None) -> Policy:
     """Build the policy registered under ``name``.
+
+    Parameters
+    ----------
+    name : str
+        A registered name (:data:`POLICY_NAMES`), ``hydranext`` with its variant settings.
+    checkpoint : path, optional
+        The checkpoint the learned policies load (the shipped one by default); ``@ckpt=``
+        overrides it.
 
     Raises
     ------
     ValueError
-        If ``name`` is unknown (the message lists the known names) or a bad variant (see
-        :func:`parse_policy_name`).
+        If ``name`` is unknown (the message lists the known names), a bad variant (see
+        :func:`parse_policy_name`) or names a checkpoint directory without a checkpoint.
     """
     base, settings = parse_policy_name(name)
-    policy = _variant(settings) if settings else POLICIES[base]()
+    checkpoint = _checkpoint_of(settings, checkpoint)
+    if "ckpt" in settings and not (Path(checkpoint) / CONFIG_NAME).is_file():
+        raise ValueError(
+            f"{name}: no checkpoint in {checkpoint!r}; create it with `hydranext train --data "
+            f"data/train --out {checkpoint}` (with --ctrl-hz / --dp-hz for the frequency study, "
+            "see `hydranext ablate frequency --help`)"
+        )
+    if base == "hydranext" and settings:
+        policy = HydraNeXtPolicy(hydranext_config(settings), checkpoint)
+    else:
+        policy = POLICIES[base](checkpoint)
     policy.name = name
     return policy

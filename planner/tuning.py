@@ -17,19 +17,19 @@ and its variants read it (:mod:`planner.registry`); settings given in a variant 
 from __future__ import annotations
 
 import json
-import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
+
+from planner.hydranext import HydraNeXtConfig
+from planner.refinement import RefinementConfig
+from sim.files import atomic_write_text
 
 TUNING_ENV = "HYDRANEXT_TUNING"
 """Environment variable naming a tuning file to use instead of the shipped one."""
 
 DEFAULT_TUNING_FILE = Path(__file__).with_name("tuning.json")
 """The shipped tuning file (installed as package data)."""
-
-TAU_RANGE = (1, 4)
-"""Allowed brake votes: 1 .. the number of refinement candidates."""
 
 _KEYS = ("tau", "brake_threshold", "note")
 
@@ -41,7 +41,7 @@ class Tuning:
     Parameters
     ----------
     tau : int
-        Brake votes needed for the ensemble to brake, in ``1 .. 4``.
+        Brake votes needed for the ensemble to brake, in ``1 .. 4`` (the candidates).
     brake_threshold : float or None
         pi_ctrl's brake probability threshold in (0, 1); None keeps the checkpoint's.
     note : str
@@ -58,17 +58,12 @@ class Tuning:
     note: str = ""
 
     def __post_init__(self) -> None:
-        low, high = TAU_RANGE
-        integer = isinstance(self.tau, int) and not isinstance(self.tau, bool)
-        if not integer or not low <= self.tau <= high:
-            raise ValueError(f"tau must be an integer in {low}..{high}, got {self.tau!r}")
-        threshold = self.brake_threshold
-        if threshold is not None:
-            if isinstance(threshold, bool) or not isinstance(threshold, int | float):
-                raise ValueError(f"brake_threshold must be null or a number, got {threshold!r}")
-            if not (math.isfinite(threshold) and 0.0 < threshold < 1.0):
-                raise ValueError(f"brake_threshold must lie in (0, 1), got {threshold!r}")
-            object.__setattr__(self, "brake_threshold", float(threshold))
+        # the planner's own checks of both values
+        HydraNeXtConfig(
+            refinement=RefinementConfig(tau=self.tau), brake_threshold=self.brake_threshold
+        )
+        if self.brake_threshold is not None:
+            object.__setattr__(self, "brake_threshold", float(self.brake_threshold))
         if not isinstance(self.note, str):
             raise ValueError(f"note must be a string, got {self.note!r}")
 
@@ -137,6 +132,4 @@ def write_tuning(tuning: Tuning, path: str | os.PathLike) -> Path:
     """
     if not isinstance(tuning, Tuning):
         raise ValueError(f"tuning must be a Tuning, got {tuning!r}")
-    from sim.files import atomic_write_text
-
     return atomic_write_text(Path(path), json.dumps(tuning.to_dict(), indent=2) + "\n")

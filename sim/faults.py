@@ -40,14 +40,13 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import asdict, dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from dynamics import VehicleParams
-    from planner.policy import PolicyOutput
-    from sim.observation import Observation, ObservationBuilder
+from controllers.estimation import AgentTracks, EgoStateEstimator
+from dynamics import VehicleParams
+from sim.observation import Observation, ObservationBuilder
+from sim.policy import PolicyOutput
 
 FAULT_NAMES: tuple[str, ...] = ("none", "noise", "drop", "delay", "all")
 """Names of the fault presets; ``"all"`` is noise, drop and delay together."""
@@ -327,8 +326,6 @@ class FaultInjector:
         self.estimator = None
         self.agent_tracks = None
         if config.ekf:
-            from controllers.estimation import AgentTracks, EgoStateEstimator
-
             std = tuple(np.maximum(self.sigma, _MIN_MEASUREMENT_STD))
             self.estimator = EgoStateEstimator(
                 params, self.dt, process_std=config.ego_process_std, measurement_std=std
@@ -435,7 +432,7 @@ class FaultInjector:
 
         Parameters
         ----------
-        output : planner.policy.PolicyOutput
+        output : sim.policy.PolicyOutput
             What the policy returned this step.
         step : int
             Policy step, for the events.
@@ -443,8 +440,6 @@ class FaultInjector:
         k = self.config.delay_steps
         if k == 0:
             return output
-        from planner.policy import PolicyOutput  # planner reads sim types; import lazily
-
         self._pending.append(output)
         if len(self._pending) > k:
             return self._pending.popleft()

@@ -12,6 +12,8 @@ from sim.faults import FaultConfig, FaultInjector
 from sim.infractions import InfractionMonitor, traffic_speed
 from sim.metrics import EpisodeMetrics, EpisodeTrace, Infraction, score_episode
 from sim.observation import ObservationBuilder
+from sim.policy import EpisodeContext, Policy
+from sim.scenarios import make_env
 
 POLICY_FREQUENCY = 10
 DT = 1.0 / POLICY_FREQUENCY
@@ -27,7 +29,7 @@ class EpisodeResult:
 
 
 def run_episode(
-    policy,
+    policy: Policy,
     scenario_id: str,
     seed: int,
     *,
@@ -40,7 +42,7 @@ def run_episode(
 
     Parameters
     ----------
-    policy : planner.policy.Policy
+    policy : sim.policy.Policy
         The driver.
     scenario_id : str
         A registered scenario id.
@@ -61,9 +63,6 @@ def run_episode(
     -------
     EpisodeResult
     """
-    from planner.policy import EpisodeContext  # planner reads sim types; import lazily
-    from sim.scenarios import make_env
-
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     if faults is not None and not isinstance(faults, FaultConfig):

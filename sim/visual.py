@@ -32,6 +32,8 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import FancyArrow, Polygon
 
 from dynamics.frames import world_to_ego
+from sim.files import atomic_write
+from sim.runner import run_episode
 
 COLORS: dict[str, str] = {
     "lane": "0.55",
@@ -334,7 +336,7 @@ class SnapshotRecorder:
 
     Parameters
     ----------
-    policy : planner.policy.Policy
+    policy : sim.policy.Policy
         The driver; its ``name``, ``reset`` and ``act`` are passed through.
     keep : callable, optional
         ``keep(step, output) -> bool``; every step by default.
@@ -389,8 +391,6 @@ def record_episode(
     result : sim.runner.EpisodeResult
     snapshots : list of Snapshot
     """
-    from sim.runner import run_episode
-
     recorder = SnapshotRecorder(policy, keep)
     result = run_episode(recorder, scenario_id, seed)
     return result, recorder.snapshots
@@ -637,8 +637,6 @@ def write_video(frames: Sequence[np.ndarray], path: str | Path, fps: int = 10) -
         On no frames, frames that are not ``(H, W, 3)`` or differ in shape, or ``fps < 1``.
     """
     import imageio.v3 as iio
-
-    from sim.files import atomic_write
 
     if len(frames) == 0:
         raise ValueError(f"no frames to write to {path}")

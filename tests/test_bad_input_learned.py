@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from learned.collect import CollectConfig
+from hydranext.collect import CollectConfig
 from learned.encoder import SceneEncoderConfig
 from learned.model import ModelConfig
 from learned.pi_ctrl import ControlDecoderConfig

@@ -9,7 +9,7 @@ from hydranext.cli import main
 
 
 def test_ablation_studies_name_valid_policies():
-    from hydranext.cli import ABLATIONS
+    from hydranext.studies import ABLATIONS
     from planner.registry import parse_policy_name
 
     for names in ABLATIONS.values():
@@ -54,11 +54,12 @@ def test_bench_sim_reports_steps_per_second():
 def test_bench_estimation_rows_and_errors(tmp_path, monkeypatch, capsys):
     import functools
 
+    import sim.runner
     import sim.scenarios
     from bench import estimation
 
     monkeypatch.setattr(
-        sim.scenarios, "make_env", functools.partial(sim.scenarios.make_env, time_limit_s=3.0)
+        sim.runner, "make_env", functools.partial(sim.scenarios.make_env, time_limit_s=3.0)
     )
     out = tmp_path / "estimation.json"
     res = estimation.main(str(out), [5000], ["hydranext/brake-lead-v0"], show_progress=False)
@@ -79,6 +80,6 @@ def test_bench_estimation_bad_seeds_exit_2(capsys):
 
 
 def test_demo_without_checkpoint_says_how_to_get_one(tmp_path, monkeypatch, capsys):
-    monkeypatch.setenv("HYDRANEXT_CHECKPOINT", str(tmp_path / "none"))
+    monkeypatch.setattr("learned.checkpoint.DEFAULT_CHECKPOINT", tmp_path / "none")
     assert main(["demo", "--out", str(tmp_path / "demo")]) == 2
     assert "no checkpoint" in capsys.readouterr().err

@@ -10,16 +10,18 @@ import numpy as np
 import pytest
 import torch
 
+import sim.runner
 import sim.scenarios
-from hydranext.cli import build_parser, frequency_study, main
-from learned.checkpoint import load_checkpoint
+from hydranext.cli import build_parser, main
+from hydranext.commands.train import config_from_args
+from hydranext.studies import frequency_study
+from learned.checkpoint import DEFAULT_CHECKPOINT, load_checkpoint, load_model
+from learned.dataset import observation_batch
 from learned.losses import expert_sequence
 from learned.model import ModelConfig
 from learned.pi_ctrl import ControlDecoderConfig, hold_steps
 from learned.pi_dp import DiffusionPolicyConfig
-from learned.policies import DEFAULT_CHECKPOINT, observation_batch
-from learned.train import TrainConfig, _resume_config, load_model, train
-from planner.policy import EpisodeContext
+from learned.train import TrainConfig, _resume_config, train
 from planner.refinement import (
     HOLD_STEPS,
     hold_controls,
@@ -30,6 +32,7 @@ from planner.refinement import (
 )
 from planner.registry import make_policy, policy_version
 from sim.observation import ObservationBuilder
+from sim.policy import EpisodeContext
 from sim.runner import run_episode
 
 SCENARIO = "hydranext/signs-yield-v0"
@@ -69,7 +72,7 @@ def checkpoints(collection, tmp_path_factory):
 def short_episodes(monkeypatch):
     """Make run_episode's environments end after EPISODE_S seconds."""
     monkeypatch.setattr(
-        sim.scenarios, "make_env", functools.partial(sim.scenarios.make_env, time_limit_s=EPISODE_S)
+        sim.runner, "make_env", functools.partial(sim.scenarios.make_env, time_limit_s=EPISODE_S)
     )
 
 
@@ -136,7 +139,6 @@ def test_old_config_without_the_field_loads_with_the_defaults():
 
 def test_shipped_checkpoint_drives_as_before(scene, monkeypatch):
     """The default path equals the pre-frequency formula: 2 Hz C held 5 steps, 10 Hz proposals."""
-    monkeypatch.delenv("HYDRANEXT_CHECKPOINT", raising=False)
     observation, context = scene
     plain, named = make_policy("hydranext"), make_policy(f"hydranext@ckpt={DEFAULT_CHECKPOINT}")
     outs = []
@@ -161,7 +163,7 @@ def test_shipped_checkpoint_drives_as_before(scene, monkeypatch):
     )
     sha = json.loads((DEFAULT_CHECKPOINT / "config.json").read_text())["weights_sha256"]
     named_version = policy_version(f"hydranext@ckpt={DEFAULT_CHECKPOINT}")
-    assert named_version == policy_version("traj+pid") + "+tracker(lqr)+guard(on)"
+    assert named_version == policy_version("hydranext")  # the same checkpoint and config
     assert policy_version("traj+pid").startswith(sha + "+model-")
 
 
@@ -229,8 +231,10 @@ def test_ckpt_variant_drives_a_closed_loop_episode(key, checkpoints, short_episo
 def test_train_options_reach_the_config(monkeypatch, tmp_path):
     args = build_parser().parse_args(["train", "--ctrl-hz", "10", "--dp-hz", "2"])
     assert (args.ctrl_hz, args.dp_hz) == (10, 2)
-    defaults = build_parser().parse_args(["train"])
-    assert (defaults.ctrl_hz, defaults.dp_hz) == (2, 10)
+    defaults = config_from_args(build_parser().parse_args(["train"]))
+    assert defaults == TrainConfig()  # an option left out keeps TrainConfig's default
+    short = config_from_args(build_parser().parse_args(["train", "--steps", "10"]))
+    assert (short.log_every, short.eval_every, short.checkpoint_every) == (10, 10, 10)
     seen = {}
 
     def fake_train(data, out, config):

@@ -9,16 +9,11 @@ import pytest
 import torch
 
 import learned.train as train_mod
-from learned.checkpoint import WEIGHTS_NAME, load_checkpoint
-from learned.collect import load_collection
+from learned.checkpoint import WEIGHTS_NAME, load_cached_model, load_checkpoint, load_model
+from learned.collection import load_collection
 from learned.dataset import LABEL_KEYS, TrainingSet
-from learned.policies import (
-    ControlDecoderPolicy,
-    DiffusionRandomPolicy,
-    TrajectoryPIDPolicy,
-    load_cached_model,
-)
-from learned.train import TrainConfig, load_model, train
+from learned.train import TrainConfig, train
+from planner.branches import ControlDecoderPolicy, DiffusionRandomPolicy, TrajectoryPIDPolicy
 from sim.runner import run_episode
 
 
@@ -171,8 +166,8 @@ def test_learned_policies_drive_in_closed_loop(kind, checkpoint):
 
 
 def test_dp_rand_is_seeded(checkpoint):
-    from planner.policy import EpisodeContext
     from sim.observation import ObservationBuilder
+    from sim.policy import EpisodeContext
     from sim.scenarios import make_env
 
     env = make_env("hydranext/signs-yield-v0")

@@ -24,8 +24,8 @@ def test_expert_brakes_for_a_hard_braking_lead():
 
 
 def test_proposals_are_consistent_and_deterministic():
-    from planner.policy import EpisodeContext
     from sim.observation import ObservationBuilder
+    from sim.policy import EpisodeContext
     from sim.scenarios import make_env
 
     plans = []

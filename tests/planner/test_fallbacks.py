@@ -17,9 +17,10 @@ import torch
 
 import planner.mpc_projection
 import planner.refinement
+import sim.runner
 import sim.scenarios
 from controllers.mpc_common import SolveResult
-from learned.policies import DEFAULT_CHECKPOINT
+from learned.checkpoint import DEFAULT_CHECKPOINT
 from planner.registry import make_policy
 from sim.runner import run_episode
 
@@ -37,7 +38,7 @@ pytestmark = pytest.mark.skipif(
 def short_episodes(monkeypatch):
     torch.set_num_threads(1)
     monkeypatch.setattr(
-        sim.scenarios, "make_env", functools.partial(sim.scenarios.make_env, time_limit_s=2.0)
+        sim.runner, "make_env", functools.partial(sim.scenarios.make_env, time_limit_s=2.0)
     )
 
 

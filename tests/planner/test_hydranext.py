@@ -2,31 +2,43 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import numpy as np
 import pytest
 import torch
 
+import sim.runner
 import sim.scenarios
 from controllers.mpc_common import SolveResult
 from dynamics import Control
-from learned.collect import CollectConfig, collect
+from hydranext.collect import CollectConfig, collect
 from learned.train import TrainConfig, train
+from planner.guard import GuardConfig
 from planner.hydranext import (
     DiffusionTrajectoryPolicy,
+    HydraNeXtConfig,
     HydraNeXtPolicy,
+    SamplerConfig,
     TrajectoryControlPolicy,
     TrajectoryTrackerPolicy,
 )
 from planner.mpc_projection import MPCProjectionPolicy
-from planner.policy import EpisodeContext
 from planner.refinement import RefinementConfig
 from sim.observation import ObservationBuilder
+from sim.policy import EpisodeContext
 from sim.runner import run_episode
 
 SCENARIO = "hydranext/signs-yield-v0"
 EPISODE_S = 2.0
+PAPER = HydraNeXtConfig(tracker="pid", guard=None)
+"""The paper's candidates: PID(T), no guard (the shipped default differs in both)."""
+
+
+def paper(**sampling) -> HydraNeXtConfig:
+    """PAPER with pi_dp sampling overrides."""
+    return dataclasses.replace(PAPER, sampling=SamplerConfig(**sampling))
 
 
 def tiny_config() -> TrainConfig:
@@ -57,7 +69,7 @@ def checkpoint(tmp_path_factory):
 def short_episodes(monkeypatch):
     """Make run_episode's environments end after EPISODE_S seconds."""
     monkeypatch.setattr(
-        sim.scenarios, "make_env", functools.partial(sim.scenarios.make_env, time_limit_s=EPISODE_S)
+        sim.runner, "make_env", functools.partial(sim.scenarios.make_env, time_limit_s=EPISODE_S)
     )
 
 
@@ -73,9 +85,9 @@ def scene():
 
 
 BUILDERS = {
-    "hydranext": lambda ck: HydraNeXtPolicy(ck),
-    "traj+ctrl": lambda ck: TrajectoryControlPolicy(ck),
-    "dp-traj": lambda ck: DiffusionTrajectoryPolicy(ck),
+    "hydranext": lambda ck: HydraNeXtPolicy(PAPER, ck),
+    "traj+ctrl": lambda ck: TrajectoryControlPolicy(checkpoint=ck),
+    "dp-traj": lambda ck: DiffusionTrajectoryPolicy(checkpoint=ck),
     "traj+lqr": lambda ck: TrajectoryTrackerPolicy("lqr", ck),
     "traj+mpc": lambda ck: TrajectoryTrackerPolicy("mpc-osqp", ck),
     "mpc-projection": lambda ck: MPCProjectionPolicy("mpc-osqp", "trajectory", ck),
@@ -97,7 +109,7 @@ def test_policies_drive_in_closed_loop(name, checkpoint, short_episodes):
 
 def test_hydranext_step_records_matching(checkpoint, scene):
     observation, context = scene
-    policy = HydraNeXtPolicy(checkpoint, num_proposals=6)
+    policy = HydraNeXtPolicy(paper(num_proposals=6), checkpoint)
     policy.reset(context)
     out = policy.act(observation, context)
     info = out.info
@@ -112,7 +124,7 @@ def test_hydranext_step_records_matching(checkpoint, scene):
 
 def test_same_seed_same_controls(checkpoint, short_episodes):
     torch.set_num_threads(1)
-    runs = [run_episode(HydraNeXtPolicy(checkpoint), SCENARIO, 100_002) for _ in range(2)]
+    runs = [run_episode(HydraNeXtPolicy(PAPER, checkpoint), SCENARIO, 100_002) for _ in range(2)]
     np.testing.assert_array_equal(runs[0].trace.controls, runs[1].trace.controls)
 
 
@@ -120,7 +132,7 @@ def test_seed_drives_the_proposals(checkpoint, scene):
     observation, context = scene
     proposals = []
     for seed in (5, 5, 6):
-        policy = HydraNeXtPolicy(checkpoint)
+        policy = HydraNeXtPolicy(PAPER, checkpoint)
         policy.reset(EpisodeContext(context.scenario_id, context.route, 0.1, seed))
         policy.act(observation, context)
         proposals.append(policy.last.proposals)
@@ -130,7 +142,7 @@ def test_seed_drives_the_proposals(checkpoint, scene):
 
 def test_sampler_overrides_leave_the_shared_model_alone(checkpoint, scene):
     observation, context = scene
-    policy = HydraNeXtPolicy(checkpoint, num_proposals=3, sampler="ddpm", inference_steps=5)
+    policy = HydraNeXtPolicy(paper(num_proposals=3, sampler="ddpm", inference_steps=5), checkpoint)
     dp = policy.model.pi_dp
     before = (dp.cfg, dp.sampler, type(dp.sampler).__name__, dp.sampler.num_inference_steps)
     policy.reset(context)
@@ -140,10 +152,16 @@ def test_sampler_overrides_leave_the_shared_model_alone(checkpoint, scene):
     assert len(policy._scheduler.timesteps) == 5
     after = (dp.cfg, dp.sampler, type(dp.sampler).__name__, dp.sampler.num_inference_steps)
     assert after == before
+    ctrl_cfg = policy.model.pi_ctrl.cfg
+    strict = HydraNeXtPolicy(dataclasses.replace(PAPER, brake_threshold=0.01), checkpoint)
+    strict.reset(context)
+    strict.act(observation, context)
+    assert strict.model.pi_ctrl.cfg is ctrl_cfg and ctrl_cfg.brake_threshold != 0.01
+    assert strict.last.ctrl_seq[:, 0].all()  # every step brakes at a threshold of 0.01
     with pytest.raises(ValueError, match="inference_steps"):
-        HydraNeXtPolicy(checkpoint, inference_steps=10_000)
+        HydraNeXtPolicy(paper(inference_steps=10_000), checkpoint)
     with pytest.raises(ValueError, match="sampler"):
-        HydraNeXtPolicy(checkpoint, sampler="euler")
+        HydraNeXtPolicy(paper(sampler="euler"), checkpoint)
     with pytest.raises(ValueError, match="solver"):
         MPCProjectionPolicy("lqr", checkpoint=checkpoint)
     with pytest.raises(ValueError, match="target"):
@@ -158,7 +176,7 @@ def test_nan_proposals_fall_back_to_the_two_branch_ensemble(
     checkpoint, scene, monkeypatch, short_episodes
 ):
     observation, context = scene
-    policy = HydraNeXtPolicy(checkpoint)
+    policy = HydraNeXtPolicy(PAPER, checkpoint)
     monkeypatch.setattr(policy.model.pi_dp, "sample", nan_like_sample)
     policy.reset(context)
     out = policy.act(observation, context)
@@ -173,7 +191,7 @@ def test_nan_proposals_fall_back_to_the_two_branch_ensemble(
 
 def test_partly_nan_proposals_are_dropped(checkpoint, scene, monkeypatch):
     observation, context = scene
-    policy = HydraNeXtPolicy(checkpoint, num_proposals=4)
+    policy = HydraNeXtPolicy(paper(num_proposals=4), checkpoint)
     real = policy.model.pi_dp.sample
 
     def some_nan(*args, **kwargs):
@@ -190,7 +208,7 @@ def test_partly_nan_proposals_are_dropped(checkpoint, scene, monkeypatch):
 
 def test_failures_fall_back_to_pid_then_brake(checkpoint, scene, monkeypatch):
     observation, context = scene
-    policy = HydraNeXtPolicy(checkpoint)
+    policy = HydraNeXtPolicy(PAPER, checkpoint)
     policy.reset(context)
 
     def broken(*args, **kwargs):
@@ -211,7 +229,7 @@ def test_failures_fall_back_to_pid_then_brake(checkpoint, scene, monkeypatch):
 
 def test_dp_traj_applies_the_matched_proposal(checkpoint, scene):
     observation, context = scene
-    policy = DiffusionTrajectoryPolicy(checkpoint)
+    policy = DiffusionTrajectoryPolicy(checkpoint=checkpoint)
     policy.reset(context)
     out = policy.act(observation, context)
     first = policy.last.proposals[out.info["i"], 0]
@@ -221,7 +239,7 @@ def test_dp_traj_applies_the_matched_proposal(checkpoint, scene):
 
 def test_two_branch_policy_skips_pi_dp(checkpoint, scene):
     observation, context = scene
-    policy = TrajectoryControlPolicy(checkpoint)
+    policy = TrajectoryControlPolicy(checkpoint=checkpoint)
     policy.reset(context)
     out = policy.act(observation, context)
     assert policy.refinement == RefinementConfig(tau=1, candidates=("pid", "ctrl"))
@@ -252,7 +270,9 @@ def test_tcp_brake_rule_on_the_tracked_t_candidate(checkpoint, plan_speed):
     traj = np.column_stack([plan_speed * 0.5 * np.arange(1, 7), np.zeros(6)])
     by_rule = {}
     for rule in ("tracker", "tcp"):
-        policy = HydraNeXtPolicy(checkpoint, trajectory_tracker="lqr", t_brake=rule)
+        policy = HydraNeXtPolicy(
+            dataclasses.replace(PAPER, tracker="lqr", t_brake=rule), checkpoint
+        )
         by_rule[rule] = policy._track_t(traj, observation, 10.0)
     slower = 10.0 / plan_speed > 1.1  # TCP's brake ratio
     assert by_rule["tracker"].brake == 0  # a gentle slow-down is not nearer full braking
@@ -265,7 +285,7 @@ def test_tcp_brake_rule_on_the_tracked_t_candidate(checkpoint, plan_speed):
 
 def test_unknown_t_brake_rule_is_named(checkpoint):
     with pytest.raises(ValueError, match="t_brake.*'sometimes'"):
-        HydraNeXtPolicy(checkpoint, trajectory_tracker="lqr", t_brake="sometimes")
+        HydraNeXtConfig(tracker="lqr", t_brake="sometimes")
 
 
 def test_guard_brake_is_applied_and_recorded(checkpoint, short_episodes, monkeypatch):
@@ -278,13 +298,17 @@ def test_guard_brake_is_applied_and_recorded(checkpoint, short_episodes, monkeyp
         return Control(1, 0.0, control.steer), "guard: test"
 
     monkeypatch.setattr(hn, "guard_control", always_brake)
-    result = run_episode(HydraNeXtPolicy(checkpoint, guard=True), SCENARIO, 100_000)
+    result = run_episode(
+        HydraNeXtPolicy(dataclasses.replace(PAPER, guard=GuardConfig()), checkpoint),
+        SCENARIO,
+        100_000,
+    )
     assert (result.trace.controls[:, 0] == 1.0).all()
     assert [e["guard"] for e in result.trace.events if "guard" in e] == ["guard: test"] * len(
         result.trace.controls
     )
-    with pytest.raises(ValueError, match="guard must be a bool"):
-        HydraNeXtPolicy(checkpoint, guard="yes")
+    with pytest.raises(ValueError, match="guard must be a GuardConfig or None"):
+        HydraNeXtConfig(guard="yes")
 
 
 def test_failing_guard_keeps_the_control_and_says_so(checkpoint, scene, monkeypatch):
@@ -294,11 +318,11 @@ def test_failing_guard_keeps_the_control_and_says_so(checkpoint, scene, monkeypa
         raise RuntimeError("boom")
 
     observation, context = scene
-    plain = HydraNeXtPolicy(checkpoint)
+    plain = HydraNeXtPolicy(PAPER, checkpoint)
     plain.reset(context)
     expected = plain.act(observation, context).control
     monkeypatch.setattr(hn, "guard_control", broken)
-    policy = HydraNeXtPolicy(checkpoint, guard=True)
+    policy = HydraNeXtPolicy(dataclasses.replace(PAPER, guard=GuardConfig()), checkpoint)
     policy.reset(context)
     out = policy.act(observation, context)
     assert out.control == expected and "guard failed: RuntimeError: boom" in out.info["fallback"]

@@ -7,9 +7,9 @@ from dynamics import ActuationMap, VehicleParams
 from planner.expert import ExpertPolicy
 from planner.forecast import forecast_agents, merge_lane
 from planner.junction import GapAcceptance, JunctionConfig, simulate_go
-from planner.policy import EpisodeContext
 from sim.infractions import priority_vehicles
 from sim.observation import ObservationBuilder
+from sim.policy import EpisodeContext
 from sim.scenarios import make_env
 from sim.scenarios.junction import Arrival
 

@@ -2,16 +2,19 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import pytest
 
-from learned.policies import DEFAULT_CHECKPOINT
-from planner.registry import make_policy, parse_policy_name, policy_version
+from learned.checkpoint import DEFAULT_CHECKPOINT
+from planner.guard import GuardConfig
+from planner.hydranext import HydraNeXtConfig
+from planner.refinement import RefinementConfig
+from planner.registry import make_policy, parse_policy_name, policy_config, policy_version
 
 
-def test_variant_settings_reach_the_planner(monkeypatch):
-    monkeypatch.delenv("HYDRANEXT_CHECKPOINT", raising=False)
+def test_variant_settings_reach_the_planner():
     name = "hydranext@tau=3,n=5,matching=release,proposals=ctrl,sampler=ddpm,steps=7"
     policy = make_policy(name)
     assert policy.name == name
@@ -19,26 +22,34 @@ def test_variant_settings_reach_the_planner(monkeypatch):
     assert policy.dp_config.num_proposals == 5
     assert (policy.dp_config.sampler, policy.dp_config.inference_steps) == ("ddpm", 7)
     assert policy.proposal_source == "ctrl"
-    assert policy.trajectory_tracker == "lqr"  # the default (planner.registry.DEFAULT_TRACKER)
-    assert make_policy("hydranext@tracker=pid").trajectory_tracker == "pid"  # the paper's
-    assert make_policy("hydranext@tracker=mpc").trajectory_tracker == "mpc-osqp"
-    assert make_policy("hydranext@tracker=lqr").trajectory_tracker == "lqr"
-    assert policy.t_brake == "tracker"
-    assert make_policy("hydranext@tbrake=tcp").t_brake == "tcp"
+    assert policy.config.tracker == "lqr"  # the shipped default
+    assert make_policy("hydranext@tracker=pid").config.tracker == "pid"  # the paper's
+    assert make_policy("hydranext@tracker=mpc-osqp").config.tracker == "mpc-osqp"
+    assert policy.config.t_brake == "tracker"
+    assert make_policy("hydranext@tbrake=tcp").config.t_brake == "tcp"
     with pytest.raises(ValueError, match="tbrake"):
         parse_policy_name("hydranext@tbrake=never")
-    assert policy.guard is True  # planner.registry.DEFAULT_GUARD
-    assert make_policy("hydranext@guard=off").guard is False
+    assert policy.config.guard == GuardConfig()  # on by default
+    assert make_policy("hydranext@guard=off").config.guard is None
     with pytest.raises(ValueError, match="guard"):
         parse_policy_name("hydranext@guard=maybe")
 
 
+def test_the_class_default_is_the_shipped_planner():
+    """HydraNeXtConfig() is what the named ``hydranext`` runs with the shipped tuning file."""
+    assert policy_config("hydranext") == HydraNeXtConfig()
+    assert make_policy("hydranext").config == HydraNeXtConfig()
+    variant = policy_config("hydranext@tau=1,guard=off,tracker=pid")
+    assert variant == dataclasses.replace(
+        HydraNeXtConfig(), refinement=RefinementConfig(tau=1), guard=None, tracker="pid"
+    )
+
+
 def test_the_t_candidate_can_be_tracked_by_mpc(monkeypatch):
-    """With tracker=mpc, T's candidate is the OSQP MPC's first control, not PID(T)."""
+    """With tracker=mpc-osqp, T's candidate is the OSQP MPC's first control, not PID(T)."""
     from sim.runner import run_episode
 
-    monkeypatch.delenv("HYDRANEXT_CHECKPOINT", raising=False)
-    policy = make_policy("hydranext@tracker=mpc")
+    policy = make_policy("hydranext@tracker=mpc-osqp")
     seen = []
     original = policy._track_t
 
@@ -55,39 +66,38 @@ def test_the_t_candidate_can_be_tracked_by_mpc(monkeypatch):
     assert isinstance(policy.last.pid_control, type(seen[0][0]))
 
 
-def test_learned_policies_are_versioned_by_the_checkpoint(monkeypatch):
-    monkeypatch.delenv("HYDRANEXT_CHECKPOINT", raising=False)
+def test_learned_policies_are_versioned_by_the_checkpoint_and_config(tmp_path):
     sha = json.loads((DEFAULT_CHECKPOINT / "config.json").read_text())["weights_sha256"]
     version = policy_version("traj+pid")
-    assert version.startswith(sha + "+model-")
-    # hydranext adds its default tracker and guard, which changed; naming them drops them
-    assert policy_version("hydranext@tau=1") == version + "+tracker(lqr)+guard(on)"
-    assert policy_version("hydranext@tau=1,tracker=pid") == version + "+guard(on)"
-    assert policy_version("hydranext@tau=1,tracker=pid,guard=off") == version
-    assert policy_version("hydranext@guard=on,tracker=lqr") == version
+    assert version.startswith(sha + "+model-") and "+config-" not in version
+    # the Hydra-NeXt policies add their whole config: any setting changes the version
+    default = policy_version("hydranext")
+    assert default == f"{version}+config-{HydraNeXtConfig().version()}"
+    assert policy_version("hydranext@tau=2,guard=on,tracker=lqr") == default
+    assert len({default, policy_version("hydranext@tau=1"), policy_version("dp-traj")}) == 3
     assert policy_version("expert") == ""
+    assert policy_version("traj+pid", checkpoint=tmp_path) == ""  # no checkpoint there
 
 
 @pytest.mark.parametrize(
     "bad, match",
     [
-        ("hydranext@tau=0", r"'tau'.*'0' \(must be >= 1 and <= 4\)"),
+        ("hydranext@tau=0", r"'tau'.*'0' \(tau must lie in \[1, 4\]"),
         ("hydranext@tau=5", r"'tau'.*'5'"),
-        ("hydranext@n=0", r"'n'.*'0' \(must be >= 1\)"),
+        ("hydranext@n=0", r"'n'.*'0' \(num_proposals must be a positive integer"),
         ("hydranext@steps=-2", r"'steps'.*'-2'"),
-        ("hydranext@sampler=euler", r"'euler' \(must be one of ddim, ddpm\)"),
+        ("hydranext@sampler=euler", r"'euler' \(sampler must be one of \('ddim', 'ddpm'\)"),
         ("hydranext@matching=x", r"'matching'.*'x'"),
-        ("hydranext@proposals=x", r"'proposals'.*'x' \(must be one of dp, ctrl\)"),
+        ("hydranext@proposals=x", r"'proposals'.*'x' \(proposal_source must be one of"),
         ("hydranext@brake=1.5", r"'brake'.*'1.5'"),
-        ("hydranext@tracker=stanley", r"'tracker'.*'stanley' \(must be one of pid, lqr, mpc\)"),
+        ("hydranext@tracker=stanley", r"'tracker'.*'stanley' \(tracker must be one of pid, lqr"),
         ("hydranext@tau=1,tau=2", "given twice"),
         ("hydranext@", "empty variant"),
         ("hydranext@n", "bad variant setting"),
         ("expert@tau=1", "only hydranext"),
     ],
 )
-def test_bad_variants_are_named(bad, match, monkeypatch):
-    monkeypatch.delenv("HYDRANEXT_CHECKPOINT", raising=False)
+def test_bad_variants_are_named(bad, match):
     with pytest.raises(ValueError, match=match):
         parse_policy_name(bad)
         make_policy(bad)

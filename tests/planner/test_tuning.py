@@ -9,7 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from learned.policies import DEFAULT_CHECKPOINT, observation_batch
+from learned.checkpoint import DEFAULT_CHECKPOINT
+from learned.dataset import observation_batch
+from planner.hydranext import HydraNeXtConfig
 from planner.registry import make_policy, parse_policy_name, policy_version
 from planner.tuning import (
     DEFAULT_TUNING_FILE,
@@ -24,7 +26,6 @@ from planner.tuning import (
 @pytest.fixture(autouse=True)
 def _shipped_files(monkeypatch):
     monkeypatch.delenv(TUNING_ENV, raising=False)
-    monkeypatch.delenv("HYDRANEXT_CHECKPOINT", raising=False)
 
 
 def _file(tmp_path, content) -> str:
@@ -65,14 +66,14 @@ def test_environment_variable_selects_a_file_and_an_argument_wins(tmp_path, monk
 @pytest.mark.parametrize(
     "content, match",
     [
-        ({"tau": 0}, r"tau must be an integer in 1\.\.4, got 0"),
+        ({"tau": 0}, r"tau must lie in \[1, 4\] \(the number of candidates\), got 0"),
         ({"tau": 5}, "got 5"),
-        ({"tau": 2.0}, "got 2.0"),
+        ({"tau": 2.0}, "tau must be an integer, got 2.0"),
         ({"tau": True}, "got True"),
         ({"tau": "2"}, "got '2'"),
         ({"brake_threshold": 0}, r"brake_threshold must lie in \(0, 1\), got 0"),
         ({"brake_threshold": 1.0}, "got 1.0"),
-        ({"brake_threshold": "0.5"}, "got '0.5'"),
+        ({"brake_threshold": "0.5"}, "brake_threshold must be a number or None, got '0.5'"),
         ({"brake_threshold": False}, "got False"),
         ({"brake": 0.5}, r"unknown keys \['brake'\]"),
         ([2, None], "must hold a JSON object"),
@@ -98,14 +99,14 @@ def test_missing_file_is_named(tmp_path):
 
 def test_named_policy_reads_the_file_and_variants_override_it(tmp_path, monkeypatch):
     plain = make_policy("hydranext")
-    assert plain.refinement.tau == 2 and plain.brake_threshold is None
+    assert plain.refinement.tau == 2 and plain.config.brake_threshold is None
     monkeypatch.setenv(TUNING_ENV, _file(tmp_path, {"tau": 3, "brake_threshold": 0.45}))
     tuned = make_policy("hydranext")
-    assert (tuned.refinement.tau, tuned.brake_threshold) == (3, 0.45)
+    assert (tuned.refinement.tau, tuned.config.brake_threshold) == (3, 0.45)
     partly = make_policy("hydranext@tau=1")
-    assert (partly.refinement.tau, partly.brake_threshold) == (1, 0.45)
+    assert (partly.refinement.tau, partly.config.brake_threshold) == (1, 0.45)
     both = make_policy("hydranext@tau=4,brake=0.7")
-    assert (both.refinement.tau, both.brake_threshold) == (4, 0.7)
+    assert (both.refinement.tau, both.config.brake_threshold) == (4, 0.7)
     # other policies ignore the file
     assert make_policy("traj+ctrl").refinement.tau == 1
 
@@ -117,7 +118,7 @@ def test_brake_variant_is_parsed_and_checked():
     )
     with pytest.raises(ValueError, match="bad value for 'brake'.*'x'"):
         parse_policy_name("hydranext@brake=x")
-    with pytest.raises(ValueError, match=r"'brake'.*'1.5' \(must lie in \(0, 1\)\)"):
+    with pytest.raises(ValueError, match=r"'brake'.*'1.5' \(brake_threshold must lie in \(0, 1\)"):
         parse_policy_name("hydranext@brake=1.5")
 
 
@@ -125,13 +126,13 @@ def test_policy_version_follows_the_tuning(tmp_path, monkeypatch):
     sha = json.loads((DEFAULT_CHECKPOINT / "config.json").read_text())["weights_sha256"]
     base = policy_version("traj+pid")  # the checkpoint's hashes
     assert base.startswith(sha)
-    tracker = "+tracker(lqr)+guard(on)"  # hydranext's default T-tracker and guard are too
-    assert policy_version("hydranext") == base + tracker  # shipped tuning adds nothing
+    shipped = policy_version("hydranext")
+    assert shipped == f"{base}+config-{HydraNeXtConfig().version()}"
     monkeypatch.setenv(TUNING_ENV, _file(tmp_path, {"tau": 3, "brake_threshold": 0.45}))
-    assert policy_version("hydranext") == base + "+tuning(tau=3,brake=0.45)" + tracker
-    assert policy_version("hydranext@tau=1") == base + "+tuning(brake=0.45)" + tracker
-    assert policy_version("hydranext@tau=1,brake=0.5") == base + tracker
-    assert policy_version("hydranext@tau=1,brake=0.5,tracker=pid,guard=off") == base
+    tuned = policy_version("hydranext")
+    assert tuned.startswith(base) and tuned != shipped
+    assert policy_version("hydranext@tau=3,brake=0.45") == tuned
+    assert policy_version("hydranext@tau=2,brake=0.45") != tuned
     assert policy_version("traj+pid") == base
 
 

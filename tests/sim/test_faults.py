@@ -15,14 +15,15 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+import hydranext.evaluate
 import sim.runner
 import sim.scenarios
 from dynamics import ActuationMap, Control, KinematicBicycle, VehicleParams
 from hydranext.cli import main
-from planner.policy import Policy, PolicyOutput
+from hydranext.evaluate import Job, evaluate, load_cached_record
 from planner.registry import make_policy
-from sim.evaluate import Job, evaluate, load_cached_record
 from sim.faults import FaultConfig, FaultInjector, parse_fault_settings
+from sim.policy import Policy, PolicyOutput
 from sim.runner import run_episode
 from sim.seeds import EVAL_SEEDS
 
@@ -35,7 +36,7 @@ SIGMA = np.array([0.5, 0.5, 0.02, 0.5])  # the defaults: x, y [m], heading [rad]
 def short_episodes(monkeypatch):
     """Cut run_episode's environments to 3 s."""
     monkeypatch.setattr(
-        sim.scenarios, "make_env", functools.partial(sim.scenarios.make_env, time_limit_s=3.0)
+        sim.runner, "make_env", functools.partial(sim.scenarios.make_env, time_limit_s=3.0)
     )
 
 
@@ -311,7 +312,7 @@ def test_same_seed_same_faulted_episode(short_episodes):
 
 
 def test_fault_setting_is_part_of_the_cache_key(tmp_path):
-    from sim.evaluate import RECORD_KEYS
+    from hydranext.evaluate import RECORD_KEYS
 
     noise = FaultConfig.from_name("noise")
     assert Job("idm", "s", 1).key == "s__1"
@@ -382,7 +383,7 @@ def test_cli_bad_faults_exit_2(args, named, tmp_path, capsys, monkeypatch):
     def must_not_run(*a, **k):
         raise AssertionError("run_episode called for invalid arguments")
 
-    monkeypatch.setattr(sim.runner, "run_episode", must_not_run)
+    monkeypatch.setattr(hydranext.evaluate, "run_episode", must_not_run)
     out = tmp_path / "out"
     assert main(["eval", "--policy", "idm", "--out", str(out), *args]) == 2
     assert named in capsys.readouterr().err

@@ -12,6 +12,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
+import sim.runner  # noqa: E402
 import sim.scenarios  # noqa: E402
 from dynamics import Control  # noqa: E402
 from planner.hydranext import StepRecord  # noqa: E402
@@ -195,7 +196,7 @@ def test_refinement_picture_without_refinement_names_the_fallback(scene):
 
 def test_recording_policy_keeps_the_selected_steps(monkeypatch):
     monkeypatch.setattr(
-        sim.scenarios, "make_env", functools.partial(sim.scenarios.make_env, time_limit_s=1.0)
+        sim.runner, "make_env", functools.partial(sim.scenarios.make_env, time_limit_s=1.0)
     )
     recorder = SnapshotRecorder(make_policy("lane-pid"), keep=lambda step, out: step % 4 == 0)
     result = run_episode(recorder, SCENARIO, SEED)

@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import sim.runner
-from sim.evaluate import RECORD_KEYS, RayExecutor, build_jobs, evaluate, format_table
+import hydranext.evaluate
+from hydranext.evaluate import RECORD_KEYS, RayExecutor, build_jobs, evaluate, format_table
 from sim.metrics import ABILITY_GROUPS, EpisodeMetrics
 from sim.seeds import EVAL_SEEDS
 
@@ -131,7 +131,7 @@ def test_resume_reuses_the_episode_cache(baseline, resumable, monkeypatch):
     def must_not_run(*args, **kwargs):
         raise AssertionError("run_episode called although every episode is cached")
 
-    monkeypatch.setattr(sim.runner, "run_episode", must_not_run)
+    monkeypatch.setattr(hydranext.evaluate, "run_episode", must_not_run)
     mtimes = {p: p.stat().st_mtime_ns for p in _cache_files(resumable)}
     assert len(mtimes) == N_EPISODES
     _run(resumable, workers=1)
@@ -160,13 +160,13 @@ def test_resume_reuses_the_episode_cache(baseline, resumable, monkeypatch):
 def test_corrupted_cache_is_recomputed(baseline, resumable, monkeypatch, corruption):
     victim = resumable / "episodes" / "idm" / f"hydranext_brake-lead-v0__{SEEDS[0]}.json"
     victim.write_text(corruption(victim.read_text()))
-    real, calls = sim.runner.run_episode, []
+    real, calls = hydranext.evaluate.run_episode, []
 
     def counting(policy, scenario_id, seed, **kwargs):
         calls.append((policy.name, scenario_id, seed))
         return real(policy, scenario_id, seed, **kwargs)
 
-    monkeypatch.setattr(sim.runner, "run_episode", counting)
+    monkeypatch.setattr(hydranext.evaluate, "run_episode", counting)
     _run(resumable, workers=1)
     assert calls == [("idm", "hydranext/brake-lead-v0", SEEDS[0])]
     assert_same_outputs(baseline, resumable)
@@ -270,7 +270,7 @@ def test_invalid_arguments_fail_before_running(kwargs, match, tmp_path, monkeypa
     def must_not_run(*args, **kw):
         raise AssertionError("run_episode called for an invalid evaluation")
 
-    monkeypatch.setattr(sim.runner, "run_episode", must_not_run)
+    monkeypatch.setattr(hydranext.evaluate, "run_episode", must_not_run)
     args = {
         "policies": ["idm"],
         "scenarios": SCENARIOS[:1],
@@ -295,7 +295,7 @@ def test_scenario_namespace_is_optional_and_shares_the_cache(resumable, monkeypa
     def must_not_run(*args, **kwargs):
         raise AssertionError("run_episode called although the episode is cached")
 
-    monkeypatch.setattr(sim.runner, "run_episode", must_not_run)
+    monkeypatch.setattr(hydranext.evaluate, "run_episode", must_not_run)
     results = evaluate(["idm"], ["brake-lead-v0"], SEEDS, None, str(resumable), show_progress=False)
     assert results["config"]["scenarios"] == ["hydranext/brake-lead-v0"]
     (episode,) = json.loads((resumable / "episodes.json").read_text())
@@ -303,7 +303,7 @@ def test_scenario_namespace_is_optional_and_shares_the_cache(resumable, monkeypa
 
 
 def test_cache_of_another_policy_version_is_recomputed(tmp_path):
-    from sim.evaluate import Job, load_cached_record
+    from hydranext.evaluate import Job, load_cached_record
 
     record = {key: 0 for key in RECORD_KEYS}
     record.update(policy="ctrl", scenario_id="s", seed=1, policy_version="abc")

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sim.files import atomic_write_text
 from sim.metrics import ABILITY_GROUPS
 
 
@@ -42,8 +43,6 @@ def _plot_abilities(results: dict, path: Path) -> None:
 
 def write_report(out_dir: Path, results: dict, episodes: list[dict], table: str) -> None:
     """Write ``report.md`` and ``plots/abilities.png`` under ``out_dir``."""
-    from sim.files import atomic_write_text
-
     out_dir = Path(out_dir)
     _plot_abilities(results, out_dir / "plots" / "abilities.png")
     lines = ["# Closed-loop evaluation", "", table, "", "![abilities](plots/abilities.png)", ""]

@@ -1,6 +1,6 @@
 """Survey the scenario suite with the baseline policies: outcomes per scenario and env speed.
 
-Run ``python -m sim.survey --scenarios all --seeds 100000-100009`` to print, per scenario,
+Run ``python -m hydranext.survey --scenarios all --seeds 100000-100009`` to print, per scenario,
 how often the IDM ego and the constant-speed follower arrive, crash or time out, and the env's
 steps per second with a zero action.
 """
@@ -14,7 +14,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from sim.idm_policy import ConstantSpeedPolicy, IDMEgoPolicy
+from planner.idm import ConstantSpeedPolicy, IDMEgoPolicy
 from sim.scenarios import make_env, resolve_scenarios
 from sim.seeds import EVAL_SEEDS, parse_seeds
 

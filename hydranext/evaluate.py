@@ -19,16 +19,24 @@ from __future__ import annotations
 
 import json
 import math
+import multiprocessing as mp
 from collections.abc import Callable, Iterable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
+from tqdm import tqdm
 
+from hydranext.report import write_report
+from planner.registry import make_policy, policy_version
 from sim.faults import FaultConfig, fault_label
 from sim.files import atomic_write, atomic_write_text
-from sim.metrics import EpisodeMetrics, aggregate
+from sim.metrics import ABILITY_GROUPS, EpisodeMetrics, aggregate
+from sim.runner import run_episode
+from sim.scenarios import SCENARIOS
+from sim.visual import write_video
 
 
 @dataclass(frozen=True)
@@ -45,6 +53,9 @@ class Job:
     faults: FaultConfig | None = None
     """Injected faults (:mod:`sim.faults`); part of the cache key, so that an episode cached
     under another fault setting is recomputed."""
+    checkpoint: str | None = None
+    """The checkpoint the learned policies load (the shipped one if None); its hashes are in
+    ``version``, so the path itself is not part of the cache key."""
 
     @property
     def key(self) -> str:
@@ -131,11 +142,6 @@ def run_job(job: Job, out_dir: str | None) -> dict:
         The episode's metrics (:class:`~sim.metrics.EpisodeMetrics` fields) plus
         ``planning_ms`` (wall time per policy call) and ``events``.
     """
-    import torch
-
-    from planner.registry import make_policy
-    from sim.runner import run_episode
-
     torch.set_num_threads(1)
     cache = None
     if out_dir is not None:
@@ -144,7 +150,7 @@ def run_job(job: Job, out_dir: str | None) -> dict:
             cached = load_cached_record(cache, job)
             if cached is not None:
                 return cached
-    policy = make_policy(job.policy)
+    policy = make_policy(job.policy, job.checkpoint)
     faults = {} if job.faults is None else {"faults": job.faults}
     result = run_episode(policy, job.scenario_id, job.seed, render=job.video, **faults)
     record = result.metrics.to_dict()
@@ -157,8 +163,6 @@ def run_job(job: Job, out_dir: str | None) -> dict:
         arrays = result.trace.to_arrays()
         atomic_write(cache.with_suffix(".npz"), lambda tmp: np.savez_compressed(tmp, **arrays))
         if job.video and result.frames:
-            from sim.visual import write_video
-
             write_video(result.frames, Path(out_dir) / "videos" / f"{job.policy}__{job.key}.gif")
         atomic_write_text(cache, _dumps(record))
     return record
@@ -185,8 +189,6 @@ class LocalExecutor:
                 records.append(run_job(job, out_dir))
                 progress()
             return records
-        import multiprocessing as mp
-
         records: list[dict | None] = [None] * len(jobs)
         with ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn")) as pool:
             futures = {pool.submit(run_job, job, out_dir): i for i, job in enumerate(jobs)}
@@ -250,6 +252,7 @@ def build_jobs(
     episodes: int | None,
     videos: int = 0,
     faults: FaultConfig | None = None,
+    checkpoint: str | None = None,
 ) -> list[Job]:
     """Return the jobs: every policy on every scenario with the first ``episodes`` seeds.
 
@@ -265,6 +268,8 @@ def build_jobs(
         Render the first ``videos`` episodes of every (policy, scenario).
     faults : FaultConfig, optional
         Faults injected in every episode.
+    checkpoint : str, optional
+        The learned policies' checkpoint (the shipped one by default).
 
     Returns
     -------
@@ -290,15 +295,21 @@ def build_jobs(
         duplicated = sorted({item for item in items if items.count(item) > 1})
         if duplicated:
             raise ValueError(f"duplicated {what} {duplicated}: their episodes would count twice")
-    from planner.registry import policy_version
-
     jobs = []
     for policy in policies:
-        version = policy_version(policy)
+        version = policy_version(policy, checkpoint)
         for scenario in scenarios:
             for k, seed in enumerate(chosen):
                 jobs.append(
-                    Job(policy, scenario, int(seed), k < videos, version=version, faults=faults)
+                    Job(
+                        policy,
+                        scenario,
+                        int(seed),
+                        k < videos,
+                        version=version,
+                        faults=faults,
+                        checkpoint=checkpoint,
+                    )
                 )
     return jobs
 
@@ -325,8 +336,6 @@ def _fmt(value: float, digits: int = 1) -> str:
 
 def format_table(results: dict) -> str:
     """Return a markdown table of the aggregated results."""
-    from sim.metrics import ABILITY_GROUPS
-
     head = (
         ["policy", "DS", "SR %", "eff.", "comfort"]
         + [g for g in ABILITY_GROUPS]
@@ -362,6 +371,7 @@ def evaluate(
     videos: int = 0,
     show_progress: bool = True,
     faults: FaultConfig | None = None,
+    checkpoint: str | None = None,
 ) -> dict:
     """Run the evaluation and write its outputs; return the ``results.json`` content.
 
@@ -388,6 +398,9 @@ def evaluate(
     faults : FaultConfig, optional
         Faults injected in every episode (:mod:`sim.faults`); recorded in the episode records
         and as ``config["faults"]``. ``None`` (no faults) leaves the outputs as they were.
+    checkpoint : str, optional
+        The checkpoint the learned policies load (the shipped one by default), passed to every
+        worker with its jobs; recorded as ``config["checkpoint"]`` when given.
 
     Returns
     -------
@@ -400,11 +413,8 @@ def evaluate(
         On an unknown policy, scenario or executor, an invalid selection (see
         :func:`build_jobs`) or ``workers < 1``, before any episode runs.
     """
-    from planner.registry import make_policy
-    from sim.scenarios import SCENARIOS
-
     for name in policies:
-        make_policy(name)  # fail fast on an unknown name
+        make_policy(name, checkpoint)  # fail fast on an unknown name or a missing checkpoint
     canonical = []
     for scenario in scenarios:
         if scenario not in SCENARIOS and f"hydranext/{scenario}" in SCENARIOS:
@@ -415,12 +425,10 @@ def evaluate(
     scenarios = canonical
     if faults is not None and not isinstance(faults, FaultConfig):
         raise TypeError(f"faults must be a FaultConfig or None, got {faults!r}")
-    jobs = build_jobs(policies, scenarios, seeds, episodes, videos, faults)
+    jobs = build_jobs(policies, scenarios, seeds, episodes, videos, faults, checkpoint)
     runner = make_executor(executor, workers)
     bar = None
     if show_progress:
-        from tqdm import tqdm
-
         bar = tqdm(total=len(jobs), desc="episodes", unit="ep")
     try:
         records = runner.map(jobs, out_dir, (lambda: bar.update(1)) if bar else (lambda: None))
@@ -436,13 +444,13 @@ def evaluate(
     }
     if faults is not None:
         results["config"]["faults"] = faults.to_dict()
+    if checkpoint is not None:
+        results["config"]["checkpoint"] = str(checkpoint)
     if out_dir is not None:
         out = Path(out_dir)
         episodes_public = [{k: v for k, v in r.items() if k != "planning_ms"} for r in records]
         atomic_write_text(out / "episodes.json", _dumps(episodes_public))
         atomic_write_text(out / "results.json", _dumps(results))
-        from sim.report import write_report
-
         write_report(out, results, episodes_public, format_table(results))
     return results
 
@@ -458,6 +466,7 @@ def evaluate_faults(
     executor: str = "local",
     videos: int = 0,
     show_progress: bool = True,
+    checkpoint: str | None = None,
 ) -> dict:
     """Run :func:`evaluate` once per fault setting and summarise the driving scores.
 
@@ -467,7 +476,7 @@ def evaluate_faults(
 
     Parameters
     ----------
-    policies, scenarios, seeds, episodes, workers, executor, videos, show_progress
+    policies, scenarios, seeds, episodes, workers, executor, videos, show_progress, checkpoint
         As for :func:`evaluate`.
     out_dir : str or None
         The sweep directory; ``None`` writes nothing.
@@ -509,6 +518,7 @@ def evaluate_faults(
             videos=videos,
             show_progress=show_progress,
             faults=setting,
+            checkpoint=checkpoint,
         )
     first = next(iter(by_label.values()))
     names = list(first["policies"])

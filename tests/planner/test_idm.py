@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from sim.idm_policy import ConstantSpeedPolicy, IDMEgoPolicy
+from planner.idm import ConstantSpeedPolicy, IDMEgoPolicy
 from sim.scenarios import make_env
 
 

@@ -30,8 +30,8 @@ from learned.schema import (
     TRAJ_STEPS,
     sample_fields,
 )
-from planner.policy import EpisodeContext, Policy, PolicyOutput
 from sim.observation import Observation, ObservationBuilder
+from sim.policy import EpisodeContext, Policy, PolicyOutput
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from learned.collect import CollectConfig, collect
+from hydranext.collect import CollectConfig, collect
 
 SCENARIO = "hydranext/signs-yield-v0"
 

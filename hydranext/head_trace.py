@@ -15,7 +15,10 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
+from learned.dataset import observation_batch
 from learned.speed_labels import anchor_segment_speeds
+from planner.registry import make_policy
+from sim.runner import run_episode
 
 
 @dataclass
@@ -56,10 +59,6 @@ def head_trace(policy_name: str, scenario_id: str, seed: int) -> list[HeadStep]:
     ValueError
         If the policy has no learned model (the name is in the message).
     """
-    from learned.policies import observation_batch
-    from planner.registry import make_policy
-    from sim.runner import run_episode
-
     policy = make_policy(policy_name)
     model = getattr(policy, "model", None)
     if model is None:

@@ -8,10 +8,12 @@ import shutil
 import numpy as np
 import pytest
 
-import learned.collect as collect_mod
+import hydranext.collect as collect_mod
+import learned.collection as collection_mod
 from dynamics import Control
-from learned.collect import CollectConfig, collect, load_collection, load_shard, shard_name
-from learned.recorder import EpisodeLog, PerturbationConfig, _Step, episode_samples
+from hydranext.collect import CollectConfig, collect
+from hydranext.recorder import EpisodeLog, PerturbationConfig, _Step, episode_samples
+from learned.collection import load_collection, load_shard, shard_name
 from learned.schema import FUTURE_STEPS, sample_fields, validate_sample_arrays
 
 SCENARIO = "hydranext/signs-yield-v0"
@@ -210,7 +212,7 @@ def _split_collection(out, tmp_path):
             shards=[entry],
             shards_total=1,
             samples=sum(e["samples"] for e in entry["episodes"]),
-            content_hash=collect_mod.content_hash([entry]),
+            content_hash=collection_mod.content_hash([entry]),
             config=dict(manifest["config"], seeds=seeds),
         )
         (part / "manifest.json").write_text(json.dumps(single))
@@ -222,18 +224,18 @@ def test_several_collections_load_as_one(collection, tmp_path):
     out, manifest = collection
     whole, _ = load_collection(out)
     first, second = _split_collection(out, tmp_path)
-    arrays, merged = collect_mod.load_collections(f"{first},{second}")
+    arrays, merged = collection_mod.load_collections(f"{first},{second}")
     for name in whole:
         np.testing.assert_array_equal(arrays[name], whole[name], err_msg=name)
     assert merged["samples"] == manifest["samples"]
     assert merged["config"]["seeds"] == [3, 6]
     assert [p["directory"] for p in merged["parts"]] == [str(first), str(second)]
     # the hash names the combination and its order
-    _, swapped = collect_mod.load_collections([second, first])
+    _, swapped = collection_mod.load_collections([second, first])
     one = load_collection(first)[1]["content_hash"]
     assert len({merged["content_hash"], swapped["content_hash"], one}) == 3
     # one directory is load_collection exactly
-    assert collect_mod.load_collections(str(out))[1] == load_collection(out)[1]
+    assert collection_mod.load_collections(str(out))[1] == load_collection(out)[1]
 
 
 def test_several_collections_reject_repeats(collection, tmp_path):
@@ -242,10 +244,10 @@ def test_several_collections_reject_repeats(collection, tmp_path):
     twin = tmp_path / "twin"
     shutil.copytree(first, twin)
     with pytest.raises(ValueError, match="seed 3 is in both"):
-        collect_mod.load_collections([first, twin])
+        collection_mod.load_collections([first, twin])
     with pytest.raises(ValueError, match="named twice"):
-        collect_mod.load_collections(f"{first},{first}")
+        collection_mod.load_collections(f"{first},{first}")
     with pytest.raises(ValueError, match="non-empty"):
-        collect_mod.load_collections(f"{first},")
+        collection_mod.load_collections(f"{first},")
     with pytest.raises(ValueError, match="no manifest"):
-        collect_mod.load_collections([first, tmp_path / "missing"])
+        collection_mod.load_collections([first, tmp_path / "missing"])

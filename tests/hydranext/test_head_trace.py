@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from hydranext.cli import main
-from learned.head_trace import format_trace, head_trace, trace_json
-from learned.policies import load_cached_model
+from hydranext.head_trace import format_trace, head_trace, trace_json
+from learned.checkpoint import load_cached_model
 
 
 @pytest.fixture(scope="module")

@@ -8,68 +8,22 @@ return NaN or infinity, the policy brakes with the wheels straight and says so i
 
 from __future__ import annotations
 
-import functools
 import os
-from pathlib import Path
 
 import numpy as np
 import torch
 
 from controllers.pid import PIDTracker
 from dynamics import Control
+from learned.checkpoint import load_cached_model
+from learned.dataset import observation_batch
 from learned.model import HydraModel
-from learned.schema import MODEL_INPUTS
-from planner.policy import EpisodeContext, Policy, PolicyOutput
+from learned.pi_dp import decode_actions
 from sim.observation import Observation
+from sim.policy import EpisodeContext, Policy, PolicyOutput
 
-CHECKPOINT_ENV = "HYDRANEXT_CHECKPOINT"
-DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "hydranext"
 SAFE_CONTROL = Control(1, 0.0, 0.0)
-
-
-def checkpoint_path(path: str | os.PathLike | None = None) -> Path:
-    """Return ``path``, else ``$HYDRANEXT_CHECKPOINT``, else the shipped checkpoint."""
-    if path is not None:
-        return Path(path)
-    env = os.environ.get(CHECKPOINT_ENV)
-    return Path(env) if env else DEFAULT_CHECKPOINT
-
-
-@functools.lru_cache(maxsize=4)
-def _cached_model(path: str, mtime: float) -> tuple[HydraModel, dict]:
-    from learned.train import load_model
-
-    return load_model(path)
-
-
-def load_cached_model(path: str | os.PathLike | None = None) -> tuple[HydraModel, dict]:
-    """Load (once per process and file version) the model of a checkpoint directory.
-
-    Raises
-    ------
-    ValueError
-        If there is no checkpoint at the resolved path, or it fails its checks.
-    """
-    root = checkpoint_path(path)
-    config = root / "config.json"
-    if not config.exists():
-        raise ValueError(
-            f"no checkpoint at {root}: train one (`hydranext train --out {root}`) or set "
-            f"{CHECKPOINT_ENV}"
-        )
-    return _cached_model(str(root), config.stat().st_mtime)
-
-
-def observation_batch(observation: Observation) -> dict[str, torch.Tensor]:
-    """Return the model inputs of one observation as a batch of one."""
-    batch = {}
-    for key in MODEL_INPUTS:
-        value = np.asarray(getattr(observation, key))
-        if value.dtype == np.bool_:
-            batch[key] = torch.from_numpy(value.copy())[None]
-        else:
-            batch[key] = torch.from_numpy(value.astype(np.float32))[None]
-    return batch
+"""Brake with the wheels straight: what a policy applies when its network fails."""
 
 
 def _finite(*arrays: np.ndarray) -> bool:
@@ -77,19 +31,33 @@ def _finite(*arrays: np.ndarray) -> bool:
 
 
 class LearnedPolicy(Policy):
-    """Base of the learned policies: a loaded model and the observation-to-batch step.
+    """Base of the learned policies: a model, from a checkpoint or given, and its branch calls.
 
     Parameters
     ----------
     checkpoint : path, optional
-        Checkpoint directory (see :func:`checkpoint_path`).
+        Checkpoint directory (the shipped one by default); loaded once per process.
+    model : HydraModel, optional
+        Use this model instead of loading a checkpoint (timing, tests).
     """
 
-    def __init__(self, checkpoint: str | os.PathLike | None = None) -> None:
-        self.model, self.record = load_cached_model(checkpoint)
+    def __init__(
+        self, checkpoint: str | os.PathLike | None = None, model: HydraModel | None = None
+    ) -> None:
+        if model is None:
+            self.model, self.record = load_cached_model(checkpoint)
+        else:
+            if not isinstance(model, HydraModel):
+                raise ValueError(f"model must be a HydraModel, got {type(model).__name__}")
+            self.model, self.record = model.eval(), {}
 
     def _fallback(self, why: str) -> PolicyOutput:
         return PolicyOutput(SAFE_CONTROL, info={"fallback": why})
+
+    def _trajectory(self, scene) -> tuple[int, np.ndarray]:
+        """pi_traj's selected anchor index and its ego-frame waypoints ``(6, 2)``."""
+        index, traj = self.model.pi_traj.select(self.model.pi_traj(*scene))
+        return int(index[0]), traj[0].numpy().astype(float)
 
 
 class TrajectoryPIDPolicy(LearnedPolicy):
@@ -97,8 +65,10 @@ class TrajectoryPIDPolicy(LearnedPolicy):
 
     name = "traj+pid"
 
-    def __init__(self, checkpoint: str | os.PathLike | None = None) -> None:
-        super().__init__(checkpoint)
+    def __init__(
+        self, checkpoint: str | os.PathLike | None = None, model: HydraModel | None = None
+    ) -> None:
+        super().__init__(checkpoint, model)
         self.pid = PIDTracker()
 
     def reset(self, context: EpisodeContext) -> None:
@@ -108,9 +78,7 @@ class TrajectoryPIDPolicy(LearnedPolicy):
     def plan(self, observation: Observation) -> tuple[int, np.ndarray]:
         """Return the selected anchor index and its ego-frame waypoints ``(6, 2)``."""
         with torch.inference_mode():
-            scene = self.model.encoder(observation_batch(observation))
-            index, traj = self.model.pi_traj.select(self.model.pi_traj(*scene))
-        return int(index[0]), traj[0].numpy().astype(float)
+            return self._trajectory(self.model.encoder(observation_batch(observation)))
 
     def act(self, observation: Observation, context: EpisodeContext) -> PolicyOutput:
         """Track the selected trajectory with the PID."""
@@ -158,8 +126,6 @@ class DiffusionRandomPolicy(LearnedPolicy):
         Ten 10 Hz steps by default (four 2 Hz ones for a 2 Hz pi_dp); only the first tuple is
         applied, which is the same control at either rate.
         """
-        from learned.pi_dp import decode_actions
-
         with torch.inference_mode():
             scene = self.model.encoder(observation_batch(observation))
             actions = self.model.pi_dp.sample(*scene, generator=self.generator)

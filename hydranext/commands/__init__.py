@@ -1,0 +1,23 @@
+"""The ``hydranext`` commands, one module each: ``register`` adds its parser, ``run`` runs it.
+
+Each module imports what its command needs inside ``run``, so that ``hydranext --help`` and
+argument errors answer without loading torch.
+"""
+
+from __future__ import annotations
+
+from hydranext.commands import (
+    ablate,
+    bench,
+    calibrate,
+    collect,
+    demo,
+    evaluate,
+    figures,
+    heads,
+    openloop,
+    train,
+)
+
+COMMANDS = (bench, evaluate, collect, calibrate, train, heads, openloop, ablate, demo, figures)
+"""In the order ``hydranext --help`` lists them."""

@@ -1,0 +1,59 @@
+"""``hydranext bench``: the benchmarks that print JSON and a table (:mod:`bench`)."""
+
+from __future__ import annotations
+
+import argparse
+
+from hydranext.commands.common import pin_threads, user_error
+
+TARGETS = ("trackers", "planner", "sim", "estimation")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the ``bench`` parser."""
+    parser = sub.add_parser("bench", help="benchmarks that print JSON and a table")
+    parser.add_argument("target", choices=TARGETS)
+    parser.add_argument("--json", metavar="PATH", help="also write the JSON results here")
+    parser.add_argument("--trackers", help="comma-separated subset (trackers benchmark)")
+    parser.add_argument(
+        "--repeats",
+        type=int,
+        default=3,
+        help="runs per reference (trackers) or episodes per scenario (sim)",
+    )
+    parser.add_argument("--policies", help="comma-separated policies (sim benchmark)")
+    parser.add_argument(
+        "--seeds", help="episode seeds, e.g. 5000-5002 (estimation benchmark; default 5000)"
+    )
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the chosen benchmark."""
+    if args.repeats < 1:
+        return user_error(f"--repeats must be at least 1, got {args.repeats}")
+    pin_threads()
+    if args.target == "trackers":
+        from bench import trackers
+
+        names = args.trackers.split(",") if args.trackers else None
+        trackers.main(args.json, names, args.repeats)
+    elif args.target == "sim":
+        from bench import sim
+
+        policies = args.policies.split(",") if args.policies else ["idm", "expert"]
+        sim.main(args.json, policies, args.repeats)
+    elif args.target == "planner":
+        from bench import planner
+
+        planner.main(args.json, args.repeats)
+    else:
+        from bench import estimation
+        from sim.seeds import VALIDATION_SEEDS, parse_seeds
+
+        try:
+            seeds = parse_seeds(args.seeds) if args.seeds else [VALIDATION_SEEDS[0]]
+        except ValueError as exc:
+            return user_error(f"--seeds: {exc}")
+        estimation.main(args.json, seeds)
+    return 0
