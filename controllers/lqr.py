@@ -398,18 +398,7 @@ def lqr_config(config: LQRConfig | None, overrides: dict) -> LQRConfig:
 class _SplitLQRBase(Tracker):
     """Longitudinal LQR and reference processing shared by the two lateral solvers.
 
-    Parameters
-    ----------
-    params : VehicleParams, optional
-        Vehicle model; highway-env's by default.
-    dt : float
-        Control period and discretisation step [s].
-    actuation : ActuationMap, optional
-        Map to control tuples.
-    config : LQRConfig, optional
-        Weights, horizon and regularisation (nuPlan's by default).
-    **overrides
-        :class:`LQRConfig` fields that replace those of ``config`` (``tracking_horizon=20``).
+    The parameters are :class:`LQRTracker`'s.
     """
 
     def __init__(
@@ -567,7 +556,7 @@ class LQRTracker(_SplitLQRBase):
     config : LQRConfig, optional
         Weights, horizon and regularisation (nuPlan's by default).
     **overrides
-        :class:`LQRConfig` fields that replace those of ``config``.
+        :class:`LQRConfig` fields that replace those of ``config`` (``tracking_horizon=20``).
 
     Notes
     -----

@@ -1,4 +1,8 @@
-"""Command-line entry point of the project (``hydranext``)."""
+"""The application: the ``hydranext`` command line and the programs it runs.
+
+Evaluation (:mod:`hydranext.evaluate`), data collection (:mod:`hydranext.collect`), head traces,
+the traffic survey and the studies; one module per command in :mod:`hydranext.commands`.
+"""
 
 import os
 

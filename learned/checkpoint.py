@@ -26,7 +26,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from learned.model import HydraModel, ModelConfig
-from sim.files import atomic_write, atomic_write_text, file_sha256
+from sim.files import atomic_write, atomic_write_text, file_sha256, read_json
 
 FORMAT_VERSION = 1
 CONFIG_NAME = "config.json"
@@ -103,10 +103,7 @@ def read_config(directory: str | os.PathLike) -> dict:
         raise ValueError(
             f"{root}: not a checkpoint (no {CONFIG_NAME}); train one with `hydranext train`"
         )
-    try:
-        config = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: corrupt checkpoint config ({exc})") from exc
+    config = read_json(path, "checkpoint config")
     if config.get("format_version") != FORMAT_VERSION:
         raise ValueError(
             f"{path}: checkpoint format {config.get('format_version')!r}, this code reads "

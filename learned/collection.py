@@ -13,7 +13,6 @@ shard's SHA-256 and schema; every failure names the file.
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 import os
 from pathlib import Path
@@ -21,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from learned.schema import SCHEMA_VERSION, sample_fields, validate_sample_arrays
-from sim.files import file_sha256
+from sim.files import file_sha256, read_json
 from sim.scenarios import SCENARIO_IDS
 
 MANIFEST = "manifest.json"
@@ -89,10 +88,7 @@ def load_collection(
     path = directory / MANIFEST
     if not path.exists():
         raise ValueError(f"{directory}: no {MANIFEST}; run `hydranext collect --out {directory}`")
-    try:
-        manifest = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: corrupt manifest ({exc})") from exc
+    manifest = read_json(path, "manifest")
     if manifest.get("schema_version") != SCHEMA_VERSION:
         raise ValueError(
             f"{path}: schema version {manifest.get('schema_version')} but this code reads "

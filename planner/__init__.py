@@ -1,1 +1,4 @@
-"""Decision making: expert, refinement, MPC projection, the Hydra-NeXt planner, named policies."""
+"""Every policy: expert, idm, route followers, the learned branches, Hydra-NeXt, MPC projection.
+
+:mod:`planner.registry` builds them by name (``hydranext eval --policy NAME``).
+"""

@@ -1,8 +1,9 @@
-"""Writing files so that a reader never sees half of one, and hashing them."""
+"""Writing files so that a reader never sees half of one, hashing them, reading JSON."""
 
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import tempfile
 from collections.abc import Callable
@@ -63,3 +64,18 @@ def file_sha256(path: str | os.PathLike) -> str:
         for block in iter(lambda: handle.read(1 << 20), b""):
             digest.update(block)
     return digest.hexdigest()
+
+
+def read_json(path: str | os.PathLike, what: str) -> object:
+    """Return the JSON content of ``path``, naming ``what`` it is if it cannot be parsed.
+
+    Raises
+    ------
+    ValueError
+        ``"PATH: corrupt WHAT (reason)"`` for a file that is not valid JSON.
+    """
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: corrupt {what} ({exc})") from exc

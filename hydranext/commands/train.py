@@ -70,20 +70,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="ego features the encoder reads: status (speed, navigation, target, speed limit; "
         "the default) or all (also acceleration, yaw rate, wheel angle)",
     )
-    tr.add_argument(
-        "--ctrl-hz",
-        type=int,
-        choices=(2, 10),
-        default=DEFAULT,
-        help="pi_ctrl rate: 2 (4 queries, 0.5 s apart; the default) or 10 (10, 0.1 s apart)",
-    )
-    tr.add_argument(
-        "--dp-hz",
-        type=int,
-        choices=(2, 10),
-        default=DEFAULT,
-        help="pi_dp rate: 10 (10 steps, 1 s; the default) or 2 (4 steps, 2 s)",
-    )
+    rates = {
+        "--ctrl-hz": "pi_ctrl rate: 2 (4 queries, 0.5 s apart; default) or 10 (10, 0.1 s apart)",
+        "--dp-hz": "pi_dp rate: 10 (10 steps, 1 s; the default) or 2 (4 steps, 2 s)",
+    }
+    for flag, text in rates.items():
+        tr.add_argument(flag, type=int, choices=(2, 10), default=DEFAULT, help=text)
     tr.set_defaults(func=run)
 
 
