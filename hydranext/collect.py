@@ -33,6 +33,7 @@ from planner.registry import make_policy, parse_policy_name
 from sim.files import atomic_write, atomic_write_text, file_sha256
 from sim.runner import run_episode
 from sim.scenarios import SCENARIO_IDS, SCENARIOS
+from sim.seeds import HELD_OUT, check_seeds
 
 
 @dataclass(frozen=True)
@@ -53,6 +54,9 @@ class CollectConfig:
         Control perturbations during recording.
     policy : str
         The demonstrating policy (a registered name).
+    allow_held_out : bool
+        Collect validation, evaluation or test seeds (refused otherwise: held-out data for
+        open-loop reports only; ``--allow-eval-seeds``). Recorded in the manifest.
     """
 
     scenarios: tuple[str, ...]
@@ -61,6 +65,7 @@ class CollectConfig:
     shard_episodes: int = 8
     perturbation: PerturbationConfig = field(default_factory=PerturbationConfig)
     policy: str = "expert"
+    allow_held_out: bool = False
 
     def __post_init__(self) -> None:
         for name in ("scenarios", "seeds"):
@@ -78,6 +83,10 @@ class CollectConfig:
                 raise ValueError(f"seeds must be non-negative integers, got {seed!r}")
         if len(set(self.seeds)) != len(self.seeds):
             raise ValueError("seeds must not repeat")
+        if not isinstance(self.allow_held_out, bool):
+            raise ValueError(f"allow_held_out must be a bool, got {self.allow_held_out!r}")
+        if not self.allow_held_out:
+            check_seeds(self.seeds, HELD_OUT, "hydranext collect", "--allow-eval-seeds")
         parse_policy_name(self.policy)  # raises naming an unknown policy
         for name in ("sample_every", "shard_episodes"):
             value = getattr(self, name)
@@ -114,6 +123,7 @@ class CollectConfig:
             shard_episodes=int(data["shard_episodes"]),
             perturbation=PerturbationConfig(**pert),
             policy=str(data["policy"]),
+            allow_held_out=bool(data.get("allow_held_out", False)),
         )
 
 

@@ -17,6 +17,9 @@ episode cache (``planning_ms``), and ``report.md`` prints the latency columns.
 
 from __future__ import annotations
 
+import functools
+import hashlib
+import importlib.metadata
 import json
 import math
 import multiprocessing as mp
@@ -30,13 +33,18 @@ import torch
 from tqdm import tqdm
 
 from hydranext.report import write_report
+from hydranext.studies import DEFAULT_REFERENCE
 from planner.registry import make_policy, policy_version
 from sim.faults import FaultConfig, fault_label
 from sim.files import atomic_write, atomic_write_text
 from sim.metrics import ABILITY_GROUPS, EpisodeMetrics, aggregate
 from sim.runner import run_episode
 from sim.scenarios import SCENARIOS
+from sim.stats import paired_comparison
 from sim.visual import write_video
+
+PROJECT_ROOT = Path(__file__).resolve().parents[1]
+"""The project's root directory (the packages' parent)."""
 
 
 @dataclass(frozen=True)
@@ -48,8 +56,14 @@ class Job:
     seed: int
     video: bool = False
     version: str = ""
-    """What the policy's behaviour depends on beyond its name (a checkpoint hash); a cached
-    episode of another version is recomputed."""
+    """What the policy's behaviour depends on beyond its name and the code (the checkpoint's
+    and the config's hashes: :func:`planner.registry.policy_version`); a cached episode of
+    another version is recomputed."""
+    code: str = ""
+    """The hash of everything else an episode depends on (:func:`code_version`); a cached
+    episode of another code version is recomputed."""
+    use_cache: bool = True
+    """Reuse a valid cached episode (``--no-cache`` recomputes every one, and overwrites it)."""
     faults: FaultConfig | None = None
     """Injected faults (:mod:`sim.faults`); part of the cache key, so that an episode cached
     under another fault setting is recomputed."""
@@ -82,9 +96,50 @@ def _dumps(data) -> str:
 
 
 RECORD_KEYS: frozenset[str] = frozenset(
-    {*EpisodeMetrics.__dataclass_fields__, "planning_ms", "events", "policy_version"}
+    {
+        *EpisodeMetrics.__dataclass_fields__,
+        "planning_ms",
+        "events",
+        "policy_version",
+        "code_version",
+    }
 )
 """The keys of an episode record (and of its cache file)."""
+
+EPISODE_PACKAGES = ("dynamics", "controllers", "sim", "learned", "planner")
+"""The packages whose source runs in an episode (the scenarios are in ``sim``)."""
+
+SIMULATION = {"simulation_frequency": 10, "policy_frequency": 10}
+"""The simulation settings every episode of an evaluation runs at."""
+
+
+@functools.lru_cache(maxsize=1)
+def code_version(root: Path = PROJECT_ROOT) -> str:
+    """Return a hash of everything an episode depends on besides its policy's version.
+
+    The content of every source file of :data:`EPISODE_PACKAGES` (and the packaged data files
+    among them, such as the tuning file), the versions of the simulator and of the numerical
+    libraries, and :data:`SIMULATION`. Any edit to a scenario, the metrics, the expert or the
+    refinement changes it, so a cached episode can never outlive the code that produced it.
+
+    Parameters
+    ----------
+    root : Path
+        The project's root directory.
+    """
+    digest = hashlib.sha256()
+    for package in EPISODE_PACKAGES:
+        for path in sorted((root / package).rglob("*")):
+            if path.is_file() and path.suffix in (".py", ".json"):
+                digest.update(f"{path.relative_to(root).as_posix()}\0".encode())
+                digest.update(path.read_bytes())
+                digest.update(b"\0")
+    for library in ("highway_env", "gymnasium", "numpy", "torch", "scipy", "osqp", "casadi"):
+        digest.update(
+            f"{library}={importlib.metadata.version(library.replace('_', '-'))}\n".encode()
+        )
+    digest.update(json.dumps(SIMULATION, sort_keys=True).encode())
+    return digest.hexdigest()[:16]
 
 
 def load_cached_record(path: Path, job: Job) -> dict | None:
@@ -101,7 +156,8 @@ def load_cached_record(path: Path, job: Job) -> dict | None:
     -------
     dict or None
         The record; ``None`` when the file is missing, unreadable, not JSON, not an object,
-        lacks one of :data:`RECORD_KEYS`, or describes another policy, scenario or seed.
+        lacks one of :data:`RECORD_KEYS`, or describes another policy, scenario, seed, fault
+        setting, policy version or code version.
     """
     try:
         record = json.loads(Path(path).read_text())
@@ -116,6 +172,8 @@ def load_cached_record(path: Path, job: Job) -> dict | None:
     ):
         return None
     if record.get("policy_version", "") != job.version:
+        return None
+    if record.get("code_version", "") != job.code:
         return None
     if record.get("faults") != job.fault_record:
         return None
@@ -140,16 +198,17 @@ def run_job(job: Job, out_dir: str | None) -> dict:
     -------
     dict
         The episode's metrics (:class:`~sim.metrics.EpisodeMetrics` fields) plus
-        ``planning_ms`` (wall time per policy call) and ``events``.
+        ``planning_ms`` (wall time per policy call), ``events``, the versions, and
+        ``from_cache`` (whether the record was reused; not part of the cache file).
     """
     torch.set_num_threads(1)
     cache = None
     if out_dir is not None:
         cache = Path(out_dir) / "episodes" / job.policy / f"{job.key}.json"
-        if not job.video:
+        if job.use_cache and not job.video:
             cached = load_cached_record(cache, job)
             if cached is not None:
-                return cached
+                return {**cached, "from_cache": True}
     policy = make_policy(job.policy, job.checkpoint)
     faults = {} if job.faults is None else {"faults": job.faults}
     result = run_episode(policy, job.scenario_id, job.seed, render=job.video, **faults)
@@ -157,6 +216,7 @@ def run_job(job: Job, out_dir: str | None) -> dict:
     record["planning_ms"] = result.trace.planning_ms.tolist()
     record["events"] = result.trace.events
     record["policy_version"] = job.version
+    record["code_version"] = job.code
     if job.faults is not None:
         record["faults"] = job.fault_record
     if cache is not None:
@@ -165,7 +225,7 @@ def run_job(job: Job, out_dir: str | None) -> dict:
         if job.video and result.frames:
             write_video(result.frames, Path(out_dir) / "videos" / f"{job.policy}__{job.key}.gif")
         atomic_write_text(cache, _dumps(record))
-    return record
+    return {**record, "from_cache": False}
 
 
 def _metrics_from_record(record: dict) -> EpisodeMetrics:
@@ -253,6 +313,7 @@ def build_jobs(
     videos: int = 0,
     faults: FaultConfig | None = None,
     checkpoint: str | None = None,
+    use_cache: bool = True,
 ) -> list[Job]:
     """Return the jobs: every policy on every scenario with the first ``episodes`` seeds.
 
@@ -270,6 +331,8 @@ def build_jobs(
         Faults injected in every episode.
     checkpoint : str, optional
         The learned policies' checkpoint (the shipped one by default).
+    use_cache : bool
+        Reuse valid cached episodes.
 
     Returns
     -------
@@ -296,6 +359,7 @@ def build_jobs(
         if duplicated:
             raise ValueError(f"duplicated {what} {duplicated}: their episodes would count twice")
     jobs = []
+    code = code_version()
     for policy in policies:
         version = policy_version(policy, checkpoint)
         for scenario in scenarios:
@@ -307,6 +371,8 @@ def build_jobs(
                         int(seed),
                         k < videos,
                         version=version,
+                        code=code,
+                        use_cache=use_cache,
                         faults=faults,
                         checkpoint=checkpoint,
                     )
@@ -315,7 +381,15 @@ def build_jobs(
 
 
 def summarise(records: list[dict]) -> dict:
-    """Aggregate records into the ``results.json`` structure."""
+    """Aggregate records into the ``results.json`` structure.
+
+    Returns
+    -------
+    dict
+        ``{"policies": {NAME: aggregate}, "paired": [...]}``: :func:`sim.metrics.aggregate` per
+        policy (with the 95 % intervals), and :func:`paired_results` for every pair of policies
+        driven on the same episodes.
+    """
     by_policy: dict[str, list[dict]] = {}
     for record in records:
         by_policy.setdefault(record["policy"], []).append(record)
@@ -323,7 +397,88 @@ def summarise(records: list[dict]) -> dict:
     for policy, recs in by_policy.items():
         planning = np.concatenate([np.asarray(r["planning_ms"], dtype=float) for r in recs])
         out[policy] = aggregate([_metrics_from_record(r) for r in recs], planning)
-    return {"policies": out}
+    return {"policies": out, "paired": paired_results(by_policy)}
+
+
+def _episode_key(record: dict) -> tuple:
+    faults = record.get("faults")
+    return record["scenario_id"], int(record["seed"]), json.dumps(faults, sort_keys=True)
+
+
+def paired_results(by_policy: dict[str, list[dict]]) -> list[dict]:
+    """Compare every pair of policies on the episodes both drove (the same scenario and seed).
+
+    Parameters
+    ----------
+    by_policy : dict of str to list of dict
+        Episode records per policy, in the evaluation's policy order.
+
+    Returns
+    -------
+    list of dict
+        One entry per pair ``(first, second)`` in policy order that shares at least one
+        episode: ``first``, ``second`` and :func:`sim.stats.paired_comparison` of their driving
+        scores (``mean_difference`` = first minus second, its 95 % paired-bootstrap ``ci``,
+        ``won`` / ``lost`` / ``tied`` by first, ``episodes``, ``resolved``).
+    """
+    scores = {
+        policy: {_episode_key(r): float(r["driving_score"]) for r in recs}
+        for policy, recs in by_policy.items()
+    }
+    names = list(scores)
+    pairs = []
+    for i, first in enumerate(names):
+        for second in names[i + 1 :]:
+            shared = sorted(set(scores[first]) & set(scores[second]))
+            if not shared:
+                continue
+            a = [scores[first][k] for k in shared]
+            b = [scores[second][k] for k in shared]
+            pairs.append({"first": first, "second": second, **paired_comparison(a, b)})
+    return pairs
+
+
+def paired_against(results: dict, reference: str) -> list[dict]:
+    """Return every policy's paired comparison with ``reference`` (policy minus reference)."""
+    rows = []
+    for pair in results.get("paired", []):
+        if reference not in (pair["first"], pair["second"]):
+            continue
+        if pair["first"] == reference:  # flip to "other minus reference"
+            low, high = pair["ci"]
+            pair = {
+                **pair,
+                "first": pair["second"],
+                "second": reference,
+                "mean_difference": -pair["mean_difference"],
+                "ci": [-high, -low],
+                "won": pair["lost"],
+                "lost": pair["won"],
+            }
+        rows.append(pair)
+    return rows
+
+
+def format_paired(results: dict, reference: str) -> str:
+    """Return the markdown table of the paired DS differences against ``reference``.
+
+    Empty when ``reference`` was not evaluated.
+    """
+    rows = paired_against(results, reference)
+    if not rows:
+        return ""
+    lines = [
+        f"| policy | DS - {reference} | 95 % interval | won / lost / tied | episodes | resolved |",
+        "|---|---|---|---|---|---|",
+    ]
+    for row in rows:
+        low, high = row["ci"]
+        lines.append(
+            f"| {row['first']} | {row['mean_difference']:+.1f} | [{low:+.1f}, {high:+.1f}] | "
+            f"{row['won']} / {row['lost']} / {row['tied']} | {row['episodes']} | "
+            f"{'yes' if row['resolved'] else 'not resolved'} |"
+        )
+    return "\n".join(lines)
 
 
 def _fmt(value: float, digits: int = 1) -> str:
@@ -334,8 +489,17 @@ def _fmt(value: float, digits: int = 1) -> str:
     )
 
 
+def _with_ci(value: float, ci: list[float] | None) -> str:
+    if ci is None:
+        return _fmt(value)
+    return f"{_fmt(value)} [{_fmt(ci[0])}, {_fmt(ci[1])}]"
+
+
 def format_table(results: dict) -> str:
-    """Return a markdown table of the aggregated results."""
+    """Return a markdown table of the aggregated results.
+
+    DS and SR % carry their 95 % intervals in brackets (:func:`sim.metrics.aggregate`).
+    """
     head = (
         ["policy", "DS", "SR %", "eff.", "comfort"]
         + [g for g in ABILITY_GROUPS]
@@ -346,8 +510,8 @@ def format_table(results: dict) -> str:
         abil = res["abilities"]
         row = [
             name,
-            _fmt(res["driving_score"]),
-            _fmt(res["success_rate"]),
+            _with_ci(res["driving_score"], res.get("driving_score_ci")),
+            _with_ci(res["success_rate"], res.get("success_rate_ci")),
             _fmt(res["efficiency"]),
             _fmt(res["comfort"]),
             *[_fmt(abil.get(g, math.nan)) for g in ABILITY_GROUPS],
@@ -372,6 +536,8 @@ def evaluate(
     show_progress: bool = True,
     faults: FaultConfig | None = None,
     checkpoint: str | None = None,
+    use_cache: bool = True,
+    reference: str = DEFAULT_REFERENCE,
 ) -> dict:
     """Run the evaluation and write its outputs; return the ``results.json`` content.
 
@@ -401,11 +567,17 @@ def evaluate(
     checkpoint : str, optional
         The checkpoint the learned policies load (the shipped one by default), passed to every
         worker with its jobs; recorded as ``config["checkpoint"]`` when given.
+    use_cache : bool
+        Reuse valid cached episodes (``False``: recompute and overwrite every one).
+    reference : str
+        The policy ``report.md``'s paired table compares every other policy with (when it was
+        evaluated).
 
     Returns
     -------
     dict
-        ``{"policies": {NAME: aggregate}, "config": {...}}`` (see :func:`sim.metrics.aggregate`).
+        ``{"policies": {NAME: aggregate}, "paired": [...], "config": {...}}`` (see
+        :func:`summarise`).
 
     Raises
     ------
@@ -425,7 +597,9 @@ def evaluate(
     scenarios = canonical
     if faults is not None and not isinstance(faults, FaultConfig):
         raise TypeError(f"faults must be a FaultConfig or None, got {faults!r}")
-    jobs = build_jobs(policies, scenarios, seeds, episodes, videos, faults, checkpoint)
+    jobs = build_jobs(
+        policies, scenarios, seeds, episodes, videos, faults, checkpoint, use_cache=use_cache
+    )
     runner = make_executor(executor, workers)
     bar = None
     if show_progress:
@@ -448,10 +622,17 @@ def evaluate(
         results["config"]["checkpoint"] = str(checkpoint)
     if out_dir is not None:
         out = Path(out_dir)
-        episodes_public = [{k: v for k, v in r.items() if k != "planning_ms"} for r in records]
+        hidden = ("planning_ms", "from_cache")
+        episodes_public = [{k: v for k, v in r.items() if k not in hidden} for r in records]
         atomic_write_text(out / "episodes.json", _dumps(episodes_public))
         atomic_write_text(out / "results.json", _dumps(results))
-        write_report(out, results, episodes_public, format_table(results))
+        cached = sum(1 for r in records if r.get("from_cache"))
+        notes = [
+            f"{cached} of {len(records)} episodes came from the cache "
+            f"(code version {jobs[0].code})."
+        ]
+        paired = format_paired(results, reference)
+        write_report(out, results, episodes_public, format_table(results), paired, notes)
     return results
 
 
@@ -467,6 +648,8 @@ def evaluate_faults(
     videos: int = 0,
     show_progress: bool = True,
     checkpoint: str | None = None,
+    use_cache: bool = True,
+    reference: str = DEFAULT_REFERENCE,
 ) -> dict:
     """Run :func:`evaluate` once per fault setting and summarise the driving scores.
 
@@ -476,7 +659,8 @@ def evaluate_faults(
 
     Parameters
     ----------
-    policies, scenarios, seeds, episodes, workers, executor, videos, show_progress, checkpoint
+    policies, scenarios, seeds, episodes, workers, executor, videos, show_progress, checkpoint,
+    use_cache, reference
         As for :func:`evaluate`.
     out_dir : str or None
         The sweep directory; ``None`` writes nothing.
@@ -519,6 +703,8 @@ def evaluate_faults(
             show_progress=show_progress,
             faults=setting,
             checkpoint=checkpoint,
+            use_cache=use_cache,
+            reference=reference,
         )
     first = next(iter(by_label.values()))
     names = list(first["policies"])

@@ -41,11 +41,50 @@ def _plot_abilities(results: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def write_report(out_dir: Path, results: dict, episodes: list[dict], table: str) -> None:
-    """Write ``report.md`` and ``plots/abilities.png`` under ``out_dir``."""
+def write_report(
+    out_dir: Path,
+    results: dict,
+    episodes: list[dict],
+    table: str,
+    paired: str = "",
+    notes: list[str] | None = None,
+) -> None:
+    """Write ``report.md`` and ``plots/abilities.png`` under ``out_dir``.
+
+    Parameters
+    ----------
+    out_dir : Path
+    results : dict
+        The ``results.json`` content.
+    episodes : list of dict
+        The episode records.
+    table : str
+        The markdown table of the policies (DS and SR with their 95 % intervals).
+    paired : str
+        The markdown table of paired differences against the reference policy (left out when
+        empty).
+    notes : list of str, optional
+        Lines printed under the table (where the episodes came from).
+    """
     out_dir = Path(out_dir)
     _plot_abilities(results, out_dir / "plots" / "abilities.png")
-    lines = ["# Closed-loop evaluation", "", table, "", "![abilities](plots/abilities.png)", ""]
+    lines = ["# Closed-loop evaluation", "", table, ""]
+    lines += [
+        "DS and SR % with their 95 % intervals: percentile bootstrap over episodes for DS, "
+        "Wilson for SR. A target is met only when the interval's low end clears it.",
+        "",
+    ]
+    lines += [*(notes or []), "", "![abilities](plots/abilities.png)", ""]
+    if paired:
+        lines += [
+            "## Paired differences in DS",
+            "",
+            "Each policy against the reference on the same episodes (paired bootstrap); "
+            '"not resolved" where the interval contains 0.',
+            "",
+            paired,
+            "",
+        ]
     failures = [e for e in episodes if not e["success"]]
     if failures:
         lines += [

@@ -8,6 +8,9 @@ from pathlib import Path
 DEFAULT_COMPARISON = "expert,traj+pid,traj+ctrl,dp-traj,mpc-projection,hydranext"
 """What ``hydranext eval`` compares without ``--policy``."""
 
+DEFAULT_REFERENCE = "traj+pid"
+"""The policy the paired tables compare with (Hydra-MDP's way of driving)."""
+
 FULL_TABLE_EXTRA = ("hydranext@tracker=pid,guard=off",)
 """Rows of ``eval --full`` beyond the named policies: the paper's PID(T) candidate, no guard."""
 

@@ -50,6 +50,7 @@ from learned.vocabulary import build_vocabulary
 from sim.files import atomic_write
 from sim.observation import EGO_FEATURES
 from sim.scenarios import SCENARIO_IDS
+from sim.seeds import HELD_OUT, check_seeds
 
 EGO_STATUS_CHOICES = {"status": STATUS_EGO_FEATURES, "all": EGO_FEATURES}
 """``TrainConfig.ego_status``: the ego features the encoder reads."""
@@ -121,6 +122,10 @@ class TrainConfig:
         (all four by default; the first three are the checkpoints before ``speed_limit``).
     progress_reference : {"best", "expert"}
         What the progress label measures against (:class:`learned.labels.LabelConfig`).
+    allow_held_out : bool
+        Train on a collection that holds validation, evaluation or test seeds (refused
+        otherwise; ``hydranext train --allow-eval-seeds``, for reports only). Recorded in the
+        checkpoint's ``train`` config.
     """
 
     steps: int = 5000
@@ -145,6 +150,7 @@ class TrainConfig:
     ego_status: str = "status"
     metrics: tuple[str, ...] = METRIC_HEADS
     progress_reference: str = "best"
+    allow_held_out: bool = False
 
     def label_config(self) -> LabelConfig:
         """Return the metric-label parameters this recipe trains on."""
@@ -203,12 +209,38 @@ def lr_factor(step: int, warmup: int, total: int) -> float:
 
 
 def vocabulary_and_labels(
-    arrays: dict, config: TrainConfig, cache_dir: Path, data_hash: str, progress: bool = True
+    arrays: dict,
+    config: TrainConfig,
+    cache_dir: Path,
+    data_hash: str,
+    progress: bool = True,
+    fit_indices: np.ndarray | None = None,
 ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """Build (or load from the cache) the vocabulary and the per-anchor labels."""
+    """Build (or load from the cache) the vocabulary and the per-anchor labels.
+
+    Parameters
+    ----------
+    arrays : dict
+        The collection's samples.
+    config : TrainConfig
+    cache_dir : Path
+        Where the cache file goes.
+    data_hash : str
+        The collection's content hash (part of the cache key).
+    progress : bool
+        Print timings.
+    fit_indices : ndarray of int, optional
+        The samples k-means is fitted on (the training episodes, so that the held-out
+        calibration episodes never shape the vocabulary); every sample when None (how
+        checkpoints recording ``vocabulary_fit = "all"`` were built). The labels cover every
+        sample either way.
+    """
     label_config = config.label_config()
     label_key = hashlib.sha256(json.dumps(asdict(label_config), sort_keys=True).encode())
     key = f"{data_hash[:16]}-v{config.vocab_size}-s{config.seed}-l{label_key.hexdigest()[:8]}"
+    if fit_indices is not None:
+        fit = np.asarray(fit_indices, dtype=np.int64)
+        key += f"-f{hashlib.sha256(fit.tobytes()).hexdigest()[:8]}"
     path = cache_dir / f"labels-{key}.npz"
     if path.exists():
         try:
@@ -219,7 +251,8 @@ def vocabulary_and_labels(
         except Exception:  # a corrupt cache is rebuilt
             pass
     start = time.perf_counter()
-    anchors = build_vocabulary(arrays["traj"], config.vocab_size, seed=config.seed)
+    trajectories = arrays["traj"] if fit_indices is None else arrays["traj"][fit]
+    anchors = build_vocabulary(trajectories, config.vocab_size, seed=config.seed)
     if progress:
         print(f"vocabulary: {config.vocab_size} anchors in {time.perf_counter() - start:.1f} s")
     start = time.perf_counter()
@@ -342,8 +375,12 @@ def train(
     work = out / "work"
     work.mkdir(parents=True, exist_ok=True)
     arrays, manifest = load_collections(data_dir)
-    anchors, labels = vocabulary_and_labels(arrays, cfg, work, manifest["content_hash"], progress)
+    if not cfg.allow_held_out:
+        check_seeds(manifest["config"]["seeds"], HELD_OUT, "hydranext train", "--allow-eval-seeds")
     train_idx, val_idx = episode_split(arrays, cfg.val_fraction, cfg.seed)
+    anchors, labels = vocabulary_and_labels(
+        arrays, cfg, work, manifest["content_hash"], progress, fit_indices=train_idx
+    )
     if cfg.exclude_failed:
         train_idx = successful_samples(arrays, manifest, train_idx)
         if progress:
@@ -373,7 +410,11 @@ def train(
     generator = torch.Generator().manual_seed(cfg.seed)
     step = 0
     state_path = work / "train_state.pt"
-    run_key = {"train": _resume_config(cfg), "data": manifest["content_hash"]}
+    run_key = {
+        "train": _resume_config(cfg),
+        "data": manifest["content_hash"],
+        "vocabulary_fit": "train",
+    }
     if state_path.exists():
         state = torch.load(state_path, weights_only=False)
         if state.get("run_key") == run_key:
@@ -442,6 +483,7 @@ def train(
         "train": _json_config(cfg),
         "label_config": asdict(cfg.label_config()),
         "vocab_size": cfg.vocab_size,
+        "vocabulary_fit": "train",
         "data": {
             "content_hash": manifest["content_hash"],
             "samples": manifest["samples"],
@@ -655,12 +697,16 @@ def recalibrate(
         val_fraction=float(train_cfg["val_fraction"]),
         progress_reference=record.get("label_config", {}).get("progress_reference", "best"),
     )
+    check_seeds(manifest["config"]["seeds"], ("eval", "test"), "hydranext calibrate")
     work = Path(checkpoint_dir) / "work"
     work.mkdir(parents=True, exist_ok=True)
-    anchors, labels = vocabulary_and_labels(arrays, cfg, work, manifest["content_hash"], progress)
+    train_idx, val_idx = episode_split(arrays, cfg.val_fraction, cfg.seed)
+    fit = train_idx if record.get("vocabulary_fit", "all") == "train" else None
+    anchors, labels = vocabulary_and_labels(
+        arrays, cfg, work, manifest["content_hash"], progress, fit_indices=fit
+    )
     if not np.allclose(anchors, model.pi_traj.anchors.numpy(), atol=1e-5):
         raise ValueError(f"the vocabulary rebuilt from {data_dir} differs from the checkpoint's")
-    _, val_idx = episode_split(arrays, cfg.val_fraction, cfg.seed)
     if val_idx.size == 0:
         raise ValueError(f"{checkpoint_dir} was trained without validation episodes")
     val_set = TrainingSet(arrays, labels, val_idx)
@@ -697,6 +743,7 @@ def _resume_config(cfg: TrainConfig) -> dict:
         ("ego_status", "all"),
         ("metrics", list(LEGACY_METRIC_HEADS)),
         ("progress_reference", "best"),
+        ("allow_held_out", False),
     )
     for name, default in defaults:
         if record.get(name) == default:

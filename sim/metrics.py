@@ -14,6 +14,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from sim.comfort import comfort_signals, comfort_violations, windowed_comfort
+from sim.stats import bootstrap_mean_ci, wilson_interval
 
 PENALTIES: dict[str, float] = {
     "collision_vehicle": 0.60,
@@ -176,9 +177,12 @@ def aggregate(episodes: list[EpisodeMetrics], planning_ms: np.ndarray | None = N
     Returns
     -------
     dict
-        ``driving_score``, ``success_rate`` (percent), ``efficiency``, ``comfort``,
-        ``abilities`` (group -> success rate in percent, plus ``mean`` over the groups present),
-        ``latency_ms`` (``median``, ``p95``) and ``episodes`` (count).
+        ``driving_score`` and ``driving_score_ci`` (its 95 % percentile-bootstrap interval
+        over episodes), ``success_rate`` and ``success_rate_ci`` (percent; Wilson interval),
+        ``efficiency``, ``comfort``, ``abilities`` (group -> success rate in percent, plus
+        ``mean`` over the groups present), ``groups`` (group -> ``driving_score``,
+        ``driving_score_ci``, ``success_rate``, ``success_rate_ci``, ``episodes``),
+        ``latency_ms`` (``median``, ``p95``) and ``episodes`` (count). See :mod:`sim.stats`.
     """
     if not episodes:
         raise ValueError("no episodes to aggregate")
@@ -199,6 +203,11 @@ def aggregate(episodes: list[EpisodeMetrics], planning_ms: np.ndarray | None = N
             "median": float(np.median(planning_ms)),
             "p95": float(np.percentile(planning_ms, 95)),
         }
+    groups = {}
+    for group in ABILITY_GROUPS:
+        members = [e for e in episodes if e.group == group]
+        if members:
+            groups[group] = _intervals(members)
     return {
         "driving_score": float(ds.mean()),
         "success_rate": 100.0 * float(success.mean()),
@@ -206,5 +215,21 @@ def aggregate(episodes: list[EpisodeMetrics], planning_ms: np.ndarray | None = N
         "comfort": float(comfort.mean()),
         "abilities": abilities,
         "latency_ms": latency,
+        "episodes": len(episodes),
+        **{k: v for k, v in _intervals(episodes).items() if k.endswith("_ci")},
+        "groups": groups,
+    }
+
+
+def _intervals(episodes: list[EpisodeMetrics]) -> dict:
+    """Driving score and success rate of ``episodes`` with their 95 % intervals."""
+    ds = np.array([e.driving_score for e in episodes], dtype=float)
+    wins = int(sum(bool(e.success) for e in episodes))
+    low, high = wilson_interval(wins, len(episodes))
+    return {
+        "driving_score": float(ds.mean()),
+        "driving_score_ci": list(bootstrap_mean_ci(ds)),
+        "success_rate": 100.0 * wins / len(episodes),
+        "success_rate_ci": [100.0 * low, 100.0 * high],
         "episodes": len(episodes),
     }

@@ -1,13 +1,17 @@
-"""Seed ranges for training and evaluation, and parsing of seed selections.
+"""Seed ranges by use, and parsing of seed selections.
 
-The two ranges are disjoint so that no evaluation episode is ever seen during training:
+Seeds are split by use, so that no decision looks at the episodes it is judged on:
 
-- ``TRAIN_SEEDS = range(0, 10_000)``: data collection and training rollouts.
-- ``EVAL_SEEDS = range(100_000, 101_000)``: closed-loop evaluation only.
-- ``VALIDATION_SEEDS = range(5_000, 6_000)``: a part of the training range that the shipped
-  recipe never collects (it collects 0-89), for choosing settings in closed loop (T's tracker,
-  the brake tuning) without looking at the evaluation seeds.
+- ``train``: ``TRAIN_SEEDS = range(0, 10_000)`` without the validation seeds: data collection
+  and training rollouts;
+- ``validation``: ``VALIDATION_SEEDS = range(5_000, 6_000)``: never collected; choosing
+  settings in closed loop (T's tracker, the brake tuning, the guard);
+- ``eval``: ``EVAL_SEEDS = range(100_000, 101_000)``: the development table;
+- ``test``: ``TEST_SEEDS = range(200_000, 300_000)``: the published table only; no decision
+  ever looks at it.
 
+:func:`seed_split` names a seed's split and :func:`check_seeds` is the guard the commands use
+(collection refuses held-out seeds, calibration and tuning refuse evaluation and test seeds).
 A seed is passed to ``env.reset(seed=...)``; every scenario is deterministic given its seed.
 """
 
@@ -20,8 +24,17 @@ EVAL_SEEDS: range = range(100_000, 101_000)
 """Seeds for closed-loop evaluation; disjoint from :data:`TRAIN_SEEDS`."""
 
 VALIDATION_SEEDS: range = range(5_000, 6_000)
-"""Seeds for closed-loop model selection: inside :data:`TRAIN_SEEDS`, never collected by the
-shipped recipe (docs/results.md, "T's tracker")."""
+"""Seeds for closed-loop model selection: inside :data:`TRAIN_SEEDS`, never collected (the
+collection refuses them)."""
+
+TEST_SEEDS: range = range(200_000, 300_000)
+"""Seeds for the published table only; disjoint from every other range."""
+
+SPLITS: tuple[str, ...] = ("train", "validation", "eval", "test")
+"""The names of the splits, as ``--split`` takes them."""
+
+HELD_OUT: tuple[str, ...] = ("validation", "eval", "test")
+"""Splits no collection or training may hold."""
 
 MAX_SEEDS = 1_000_000
 """Largest number of seeds one selection may expand to."""
@@ -89,9 +102,58 @@ def parse_seeds(text: str) -> list[int]:
 
 
 def seed_split(seed: int) -> str | None:
-    """Return ``"train"`` or ``"eval"`` for a seed in one of the ranges, ``None`` otherwise."""
+    """Return the split of ``seed`` (one of :data:`SPLITS`), or ``None`` outside every range."""
+    if seed in VALIDATION_SEEDS:
+        return "validation"
     if seed in TRAIN_SEEDS:
         return "train"
     if seed in EVAL_SEEDS:
         return "eval"
+    if seed in TEST_SEEDS:
+        return "test"
     return None
+
+
+def split_seeds(split: str) -> list[int]:
+    """Return the seeds of ``split`` in increasing order.
+
+    Raises
+    ------
+    ValueError
+        For an unknown split name.
+    """
+    if split == "train":
+        return [s for s in TRAIN_SEEDS if s not in VALIDATION_SEEDS]
+    ranges = {"validation": VALIDATION_SEEDS, "eval": EVAL_SEEDS, "test": TEST_SEEDS}
+    if split not in ranges:
+        raise ValueError(f"unknown split {split!r}; choose one of {', '.join(SPLITS)}")
+    return list(ranges[split])
+
+
+def check_seeds(seeds, refused: tuple[str, ...], what: str, override: str | None = None) -> None:
+    """Raise unless no seed of ``seeds`` lies in one of the ``refused`` splits.
+
+    Parameters
+    ----------
+    seeds : iterable of int
+        The seeds to check.
+    refused : tuple of str
+        Splits (:data:`SPLITS`) that ``what`` may not use.
+    what : str
+        What is being refused, for the message (``"hydranext collect"``).
+    override : str, optional
+        The flag that allows it anyway, named in the message.
+
+    Raises
+    ------
+    ValueError
+        Naming the first offending seed, its split, and how many seeds are refused.
+    """
+    bad = [(int(s), seed_split(int(s))) for s in seeds if seed_split(int(s)) in refused]
+    if bad:
+        seed, split = bad[0]
+        hint = f"; pass {override} to allow it (recorded with the outputs)" if override else ""
+        raise ValueError(
+            f"{what}: seed {seed} lies in the {split} split ({len(bad)} such seeds); "
+            f"{what} may not use {', '.join(refused)} seeds{hint}"
+        )

@@ -7,6 +7,7 @@ import sys
 
 from hydranext.commands.common import pin_threads, user_error
 from hydranext.studies import ABLATIONS, FREQUENCY_CHECKPOINTS
+from sim.seeds import SPLITS
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -15,7 +16,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     ab.add_argument("study", choices=sorted(ABLATIONS), help="which comparison")
     ab.add_argument("--scenarios", default="all", help="'all', a group, an id, or a comma list")
     ab.add_argument("--episodes", type=int, default=5, help="episodes per scenario (%(default)s)")
-    ab.add_argument("--seeds", default=None, help="default: the evaluation range")
+    ab.add_argument(
+        "--split",
+        choices=SPLITS,
+        default="validation",
+        help="the seed range (sim.seeds); ablations judge settings, so validation by default",
+    )
+    ab.add_argument("--seeds", default=None, help="'A-B' or 'A,B,C'; overrides --split")
     ab.add_argument("--workers", type=int, default=2)
     ab.add_argument("--out", default="runs/ablate", help="output directory (%(default)s)")
     ab.add_argument(
@@ -35,13 +42,13 @@ def run(args: argparse.Namespace) -> int:
     from hydranext.evaluate import evaluate, format_table
     from hydranext.studies import frequency_study
     from sim.scenarios import resolve_scenarios
-    from sim.seeds import EVAL_SEEDS, parse_seeds
+    from sim.seeds import parse_seeds, split_seeds
 
     if args.episodes < 1 or args.workers < 1:
         return user_error("--episodes and --workers must be at least 1")
     try:
         scenarios = resolve_scenarios(args.scenarios)
-        seeds = parse_seeds(args.seeds) if args.seeds else list(EVAL_SEEDS)
+        seeds = parse_seeds(args.seeds) if args.seeds else split_seeds(args.split)
     except ValueError as exc:
         return user_error(str(exc))
     policies = ABLATIONS[args.study]

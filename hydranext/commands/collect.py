@@ -20,7 +20,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     col.add_argument(
         "--allow-eval-seeds",
         action="store_true",
-        help="allow evaluation-range seeds (held-out data for open-loop reports only)",
+        help="allow validation, evaluation and test seeds (held-out data for open-loop reports "
+        "only; recorded in the manifest)",
     )
     col.set_defaults(func=run)
 
@@ -31,23 +32,18 @@ def run(args: argparse.Namespace) -> int:
     from hydranext.collect import CollectConfig, collect
     from hydranext.recorder import PerturbationConfig
     from sim.scenarios import resolve_scenarios
-    from sim.seeds import parse_seeds, seed_split
+    from sim.seeds import parse_seeds
 
     try:
         scenarios = tuple(resolve_scenarios(args.scenarios))
         seeds = tuple(parse_seeds(args.seeds))
-        evaluation = [s for s in seeds if seed_split(s) == "eval"]
-        if evaluation and not args.allow_eval_seeds:
-            raise ValueError(
-                f"seeds {evaluation[:3]}... lie in the evaluation range; pass "
-                "--allow-eval-seeds to collect held-out data for open-loop reports"
-            )
         config = CollectConfig(
             scenarios=scenarios,
             seeds=seeds,
             sample_every=args.sample_every,
             shard_episodes=args.shard_episodes,
             perturbation=PerturbationConfig.none() if args.no_perturb else PerturbationConfig(),
+            allow_held_out=args.allow_eval_seeds,
         )
         manifest = collect(config, args.out, workers=args.workers)
     except ValueError as exc:

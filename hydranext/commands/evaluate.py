@@ -6,7 +6,8 @@ import argparse
 from pathlib import Path
 
 from hydranext.commands.common import pin_threads, user_error
-from hydranext.studies import DEFAULT_COMPARISON, FULL_TABLE_EXTRA
+from hydranext.studies import DEFAULT_COMPARISON, DEFAULT_REFERENCE, FULL_TABLE_EXTRA
+from sim.seeds import SPLITS
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -30,10 +31,27 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="episodes per scenario (the first K of --seeds; default 2 without --seeds)",
     )
     ev.add_argument(
-        "--seeds", default=None, help="'A-B' (inclusive) or 'A,B,C'; default: the evaluation range"
+        "--split",
+        choices=SPLITS,
+        default="eval",
+        help="the seed range by use (sim.seeds): train, validation (choosing settings), eval "
+        "(development), test (the published table only) (default: %(default)s)",
     )
+    ev.add_argument("--seeds", default=None, help="'A-B' (inclusive) or 'A,B,C'; overrides --split")
     ev.add_argument("--workers", type=int, default=1, help="parallel episodes")
     ev.add_argument("--executor", choices=["local", "ray"], default="local")
+    ev.add_argument(
+        "--no-cache",
+        action="store_true",
+        help="recompute every episode (cached ones are reused only when the code, policy, "
+        "checkpoint and settings are the same)",
+    )
+    ev.add_argument(
+        "--reference",
+        default=DEFAULT_REFERENCE,
+        help="the policy report.md's paired table compares every other one with "
+        "(default: %(default)s)",
+    )
     ev.add_argument("--out", default="runs/eval", help="output directory (default: %(default)s)")
     ev.add_argument(
         "--video",
@@ -72,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
     from planner.registry import POLICY_NAMES, parse_policy_name, split_policy_list
     from sim.faults import parse_fault_settings
     from sim.scenarios import resolve_scenarios
-    from sim.seeds import EVAL_SEEDS, parse_seeds
+    from sim.seeds import parse_seeds, split_seeds
 
     if args.episodes is None and args.seeds is None:
         args.episodes = 10 if args.full else 2
@@ -93,7 +111,7 @@ def run(args: argparse.Namespace) -> int:
             return user_error(str(exc))
     try:
         scenarios = resolve_scenarios(args.scenarios)
-        seeds = parse_seeds(args.seeds) if args.seeds else list(EVAL_SEEDS)
+        seeds = parse_seeds(args.seeds) if args.seeds else split_seeds(args.split)
     except ValueError as exc:
         return user_error(str(exc))
     for flag, value, low in (
@@ -113,6 +131,8 @@ def run(args: argparse.Namespace) -> int:
         "executor": args.executor,
         "videos": args.video,
         "checkpoint": checkpoint,
+        "use_cache": not args.no_cache,
+        "reference": args.reference,
     }
     if fault_settings != [None]:
         return _run_faults(args, policies, scenarios, seeds, fault_settings, common)

@@ -76,6 +76,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     }
     for flag, text in rates.items():
         tr.add_argument(flag, type=int, choices=(2, 10), default=DEFAULT, help=text)
+    tr.add_argument(
+        "--allow-eval-seeds",
+        dest="allow_held_out",
+        action="store_true",
+        default=DEFAULT,
+        help="train on a collection holding validation, evaluation or test seeds (for reports "
+        "only; recorded in the checkpoint)",
+    )
     tr.set_defaults(func=run)
 
 

@@ -251,3 +251,20 @@ def test_several_collections_reject_repeats(collection, tmp_path):
         collection_mod.load_collections(f"{first},")
     with pytest.raises(ValueError, match="no manifest"):
         collection_mod.load_collections([first, tmp_path / "missing"])
+
+
+@pytest.mark.parametrize("seed", [5_000, 100_000, 200_000])
+def test_collection_refuses_held_out_seeds_unless_allowed(seed, tmp_path):
+    with pytest.raises(ValueError, match=f"seed {seed} lies in the .* split.*--allow-eval-seeds"):
+        CollectConfig(scenarios=(SCENARIO,), seeds=(1, seed))
+    allowed = CollectConfig(scenarios=(SCENARIO,), seeds=(1, seed), allow_held_out=True)
+    assert allowed.to_json()["allow_held_out"] is True
+    assert CollectConfig.from_json(allowed.to_json()) == allowed
+
+
+def test_collect_command_refuses_validation_seeds(capsys, tmp_path):
+    from hydranext.cli import main
+
+    assert main(["collect", "--seeds", "5000-5001", "--out", str(tmp_path / "c")]) == 2
+    err = capsys.readouterr().err
+    assert "seed 5000 lies in the validation split" in err and "Traceback" not in err

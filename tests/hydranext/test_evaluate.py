@@ -89,6 +89,7 @@ def test_episodes_json_has_no_wall_clock_fields(baseline):
     assert len(episodes) == N_EPISODES
     for episode in episodes:
         expected = set(EpisodeMetrics.__dataclass_fields__) | {"events", "policy_version"}
+        expected |= {"code_version"}
         assert set(episode) == expected
     assert [(e["policy"], e["scenario_id"], e["seed"]) for e in episodes] == [
         (p, s, seed) for p in POLICIES for s in SCENARIOS for seed in SEEDS
@@ -115,6 +116,35 @@ def test_ray_executor_rejects_zero_workers():
         RayExecutor(0)
 
 
+# ----------------------------------------------------------------------------- intervals
+
+
+def test_results_carry_intervals_and_paired_differences(baseline):
+    results = json.loads((baseline / "results.json").read_text())
+    for res in results["policies"].values():
+        low, high = res["driving_score_ci"]
+        assert low <= res["driving_score"] <= high
+        low, high = res["success_rate_ci"]
+        assert 0.0 <= low <= res["success_rate"] <= high <= 100.0
+        assert set(res["groups"]) == {"emergency_brake", "overtaking"}
+    (pair,) = results["paired"]
+    assert (pair["first"], pair["second"]) == tuple(POLICIES)
+    assert pair["won"] + pair["lost"] + pair["tied"] == pair["episodes"] == len(SCENARIOS)
+    by_policy = {
+        p: [
+            e["driving_score"]
+            for e in json.loads((baseline / "episodes.json").read_text())
+            if e["policy"] == p
+        ]
+        for p in POLICIES
+    }
+    assert pair["mean_difference"] == pytest.approx(
+        np.mean(by_policy["idm"]) - np.mean(by_policy["lane-pid"])
+    )
+    report = (baseline / "report.md").read_text()
+    assert f"0 of {N_EPISODES} episodes came from the cache" in report
+
+
 # ----------------------------------------------------------------------------- resume
 
 
@@ -125,6 +155,52 @@ def resumable(baseline, tmp_path) -> Path:
     shutil.copytree(baseline, out)
     (out / "results.json").unlink()
     return out
+
+
+def _counting_runs(monkeypatch) -> list:
+    real, calls = hydranext.evaluate.run_episode, []
+
+    def counting(policy, scenario_id, seed, **kwargs):
+        calls.append((policy.name, scenario_id, seed))
+        return real(policy, scenario_id, seed, **kwargs)
+
+    monkeypatch.setattr(hydranext.evaluate, "run_episode", counting)
+    return calls
+
+
+def test_changed_code_recomputes_every_episode(resumable, monkeypatch):
+    calls = _counting_runs(monkeypatch)
+    monkeypatch.setattr(hydranext.evaluate, "code_version", lambda: "edited-tree")
+    _run(resumable, workers=1)
+    assert len(calls) == N_EPISODES
+    records = [json.loads(p.read_text()) for p in _cache_files(resumable)]
+    assert {r["code_version"] for r in records} == {"edited-tree"}
+
+
+def test_no_cache_recomputes_and_the_report_counts_the_cache(resumable, monkeypatch):
+    calls = _counting_runs(monkeypatch)
+    _run(resumable, workers=1, use_cache=False)
+    assert len(calls) == N_EPISODES
+    _run(resumable, workers=1)
+    assert len(calls) == N_EPISODES  # the second run reused all of them
+    report = (resumable / "report.md").read_text()
+    assert f"{N_EPISODES} of {N_EPISODES} episodes came from the cache" in report
+
+
+def test_code_version_follows_every_source_file(tmp_path):
+    for package in hydranext.evaluate.EPISODE_PACKAGES:
+        shutil.copytree(
+            hydranext.evaluate.PROJECT_ROOT / package,
+            tmp_path / package,
+            ignore=shutil.ignore_patterns("__pycache__"),
+        )
+    before = hydranext.evaluate.code_version(tmp_path)
+    assert before == hydranext.evaluate.code_version(hydranext.evaluate.PROJECT_ROOT)
+    scenario = tmp_path / "sim" / "scenarios" / "overtaking.py"
+    scenario.write_text(scenario.read_text() + "\n# an edit\n")
+    hydranext.evaluate.code_version.cache_clear()
+    assert hydranext.evaluate.code_version(tmp_path) != before
+    hydranext.evaluate.code_version.cache_clear()
 
 
 def test_resume_reuses_the_episode_cache(baseline, resumable, monkeypatch):
@@ -182,15 +258,18 @@ def test_corrupted_cache_is_recomputed(baseline, resumable, monkeypatch, corrupt
 
 def test_results_schema(baseline):
     results = json.loads((baseline / "results.json").read_text())
-    assert set(results) == {"policies", "config"}
+    assert set(results) == {"policies", "paired", "config"}
     assert list(results["policies"]) == POLICIES
     for res in results["policies"].values():
         assert set(res) == {
             "driving_score",
+            "driving_score_ci",
             "success_rate",
+            "success_rate_ci",
             "efficiency",
             "comfort",
             "abilities",
+            "groups",
             "latency_ms",
             "episodes",
         }
@@ -306,8 +385,9 @@ def test_cache_of_another_policy_version_is_recomputed(tmp_path):
     from hydranext.evaluate import Job, load_cached_record
 
     record = {key: 0 for key in RECORD_KEYS}
-    record.update(policy="ctrl", scenario_id="s", seed=1, policy_version="abc")
+    record.update(policy="ctrl", scenario_id="s", seed=1, policy_version="abc", code_version="")
     path = tmp_path / "r.json"
     path.write_text(json.dumps(record))
     assert load_cached_record(path, Job("ctrl", "s", 1, version="abc")) is not None
     assert load_cached_record(path, Job("ctrl", "s", 1, version="def")) is None
+    assert load_cached_record(path, Job("ctrl", "s", 1, version="abc", code="edited")) is None

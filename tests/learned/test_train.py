@@ -60,7 +60,8 @@ def test_same_seed_same_weights(collection, tmp_path, checkpoint):
     b, _ = load_checkpoint(again)
     for key in a:
         torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=key)
-    other = train(data_dir, tmp_path / "other", tiny_config(seed=1), progress=False)
+    # seed 1 holds out the longer episode: fewer trajectories left for k-means
+    other = train(data_dir, tmp_path / "other", tiny_config(seed=1, vocab_size=8), progress=False)
     c, _ = load_checkpoint(other)
     assert any(not torch.equal(a[k], c[k]) for k in a if k.startswith("pi_ctrl."))
 
@@ -302,3 +303,44 @@ def test_exclude_failed_keeps_only_completed_episodes(collection):
         train_mod.successful_samples(arrays, marked, everything)
     with pytest.raises(ValueError, match="exclude_failed must be a bool"):
         TrainConfig(exclude_failed="yes")
+
+
+def test_vocabulary_is_fitted_on_the_training_episodes_only(checkpoint, collection):
+    from learned.dataset import episode_split
+    from learned.vocabulary import build_vocabulary
+
+    data_dir, _ = collection
+    arrays = load_collection(data_dir)[0]
+    config = tiny_config()
+    train_idx, val_idx = episode_split(arrays, config.val_fraction, config.seed)
+    assert val_idx.size > 0
+    state, record = load_checkpoint(checkpoint)
+    assert record["vocabulary_fit"] == "train"
+    expected = build_vocabulary(arrays["traj"][train_idx], config.vocab_size, seed=config.seed)
+    np.testing.assert_array_equal(state["pi_traj.anchors"].numpy(), expected)
+
+
+def _with_seed(collection, tmp_path, seed):
+    """A copy of the collection whose manifest claims to hold ``seed`` too."""
+    import shutil
+
+    data_dir, _ = collection
+    copy = tmp_path / f"data-{seed}"
+    shutil.copytree(data_dir, copy)
+    manifest = json.loads((copy / "manifest.json").read_text())
+    manifest["config"]["seeds"].append(seed)
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    return copy
+
+
+@pytest.mark.parametrize("seed", [5_003, 100_001, 200_002])
+def test_training_refuses_a_collection_with_held_out_seeds(collection, tmp_path, seed):
+    data = _with_seed(collection, tmp_path, seed)
+    with pytest.raises(ValueError, match=f"hydranext train: seed {seed} lies in the"):
+        train(data, tmp_path / "ckpt", tiny_config(steps=1), progress=False)
+
+
+def test_calibration_refuses_evaluation_seeds(checkpoint, collection, tmp_path):
+    data = _with_seed(collection, tmp_path, 100_001)
+    with pytest.raises(ValueError, match="hydranext calibrate: seed 100001 lies in the eval"):
+        train_mod.recalibrate(checkpoint, data, progress=False)

@@ -318,7 +318,14 @@ def test_fault_setting_is_part_of_the_cache_key(tmp_path):
     assert Job("idm", "s", 1).key == "s__1"
     assert Job("idm", "s", 1, faults=noise).key == "s__1__noise"
     record = {key: 0 for key in RECORD_KEYS}
-    record.update(policy="idm", scenario_id="s", seed=1, policy_version="", faults=noise.to_dict())
+    record.update(
+        policy="idm",
+        scenario_id="s",
+        seed=1,
+        policy_version="",
+        code_version="",
+        faults=noise.to_dict(),
+    )
     path = tmp_path / "r.json"
     path.write_text(json.dumps(record))
     assert load_cached_record(path, Job("idm", "s", 1, faults=noise)) is not None

@@ -2,16 +2,52 @@
 
 import pytest
 
-from sim.seeds import EVAL_SEEDS, TRAIN_SEEDS, parse_seeds, seed_split
+from sim.seeds import (
+    EVAL_SEEDS,
+    HELD_OUT,
+    SPLITS,
+    TEST_SEEDS,
+    TRAIN_SEEDS,
+    VALIDATION_SEEDS,
+    check_seeds,
+    parse_seeds,
+    seed_split,
+    split_seeds,
+)
 
 
 def test_ranges_are_documented_and_disjoint():
     assert TRAIN_SEEDS == range(0, 10_000)
     assert EVAL_SEEDS == range(100_000, 101_000)
+    assert TEST_SEEDS == range(200_000, 300_000)
     assert not set(TRAIN_SEEDS) & set(EVAL_SEEDS)
+    assert not (set(TRAIN_SEEDS) | set(EVAL_SEEDS)) & set(TEST_SEEDS)
     assert seed_split(5) == "train"
+    assert seed_split(5_500) == "validation"
     assert seed_split(100_500) == "eval"
+    assert seed_split(250_000) == "test"
     assert seed_split(50_000) is None
+
+
+def test_splits_partition_their_ranges():
+    seeds = {split: split_seeds(split) for split in SPLITS}
+    assert seeds["train"][:2] == [0, 1] and 5_000 not in seeds["train"]
+    assert len(seeds["train"]) + len(seeds["validation"]) == len(TRAIN_SEEDS)
+    assert seeds["validation"] == list(VALIDATION_SEEDS)
+    assert seeds["test"][0] == 200_000
+    for split, members in seeds.items():
+        assert {seed_split(s) for s in members[:50] + members[-50:]} == {split}
+    with pytest.raises(ValueError, match="unknown split 'dev'"):
+        split_seeds("dev")
+
+
+@pytest.mark.parametrize(
+    "seed, split", [(5_001, "validation"), (100_003, "eval"), (200_007, "test")]
+)
+def test_held_out_seeds_are_refused_by_name(seed, split):
+    check_seeds([1, 2, 3], HELD_OUT, "collect")  # training seeds pass
+    with pytest.raises(ValueError, match=f"collect: seed {seed} lies in the {split} split"):
+        check_seeds([1, seed], HELD_OUT, "collect", "--allow-eval-seeds")
 
 
 @pytest.mark.parametrize(
