@@ -38,7 +38,7 @@ from planner.registry import make_policy, policy_version
 from sim.faults import FaultConfig, fault_label
 from sim.files import atomic_write, atomic_write_text
 from sim.metrics import ABILITY_GROUPS, EpisodeMetrics, aggregate
-from sim.runner import run_episode
+from sim.runner import run_batch, run_episode
 from sim.scenarios import SCENARIOS
 from sim.stats import paired_comparison
 from sim.visual import write_video
@@ -202,16 +202,72 @@ def run_job(job: Job, out_dir: str | None) -> dict:
         ``from_cache`` (whether the record was reused; not part of the cache file).
     """
     torch.set_num_threads(1)
-    cache = None
-    if out_dir is not None:
-        cache = Path(out_dir) / "episodes" / job.policy / f"{job.key}.json"
-        if job.use_cache and not job.video:
-            cached = load_cached_record(cache, job)
-            if cached is not None:
-                return {**cached, "from_cache": True}
+    cached = _cached(job, out_dir)
+    if cached is not None:
+        return cached
     policy = make_policy(job.policy, job.checkpoint)
     faults = {} if job.faults is None else {"faults": job.faults}
     result = run_episode(policy, job.scenario_id, job.seed, render=job.video, **faults)
+    return _store(job, result, out_dir)
+
+
+def run_jobs(jobs: list[Job], out_dir: str | None, batch: int) -> list[dict]:
+    """Run episodes of one policy in lock-step batches (:func:`sim.runner.run_batch`).
+
+    A top-level function so that process pools and Ray can ship it. Cached episodes are reused
+    as :func:`run_job` reuses them; the others are driven ``batch`` at a time with one policy
+    instance each, their policies deciding together. A job that wants a video runs alone.
+
+    Parameters
+    ----------
+    jobs : list of Job
+        Episodes of the same policy, checkpoint and fault setting.
+    out_dir : str or None
+        The evaluation directory (the cache); ``None`` runs without one.
+    batch : int
+        Episodes stepped together.
+
+    Returns
+    -------
+    list of dict
+        The records, in the order of ``jobs``.
+    """
+    torch.set_num_threads(1)
+    if len({(j.policy, j.checkpoint, j.faults) for j in jobs}) > 1:
+        raise ValueError("run_jobs needs jobs of one policy, checkpoint and fault setting")
+    records: list[dict | None] = [_cached(job, out_dir) for job in jobs]
+    todo = [k for k, r in enumerate(records) if r is None and not jobs[k].video]
+    for k, record in enumerate(records):
+        if record is None and jobs[k].video:
+            records[k] = run_job(jobs[k], out_dir)
+    if todo:
+        first = jobs[todo[0]]
+        results = run_batch(
+            [(jobs[k].scenario_id, jobs[k].seed) for k in todo],
+            lambda: make_policy(first.policy, first.checkpoint),
+            batch,
+            faults=first.faults,
+        )
+        for index, result in results:
+            k = todo[index]
+            records[k] = _store(jobs[k], result, out_dir)
+    return records  # type: ignore[return-value]
+
+
+def _cached(job: Job, out_dir: str | None) -> dict | None:
+    """Return ``job``'s valid cached record (marked ``from_cache``), or None."""
+    if out_dir is None or not job.use_cache or job.video:
+        return None
+    cached = load_cached_record(_cache_path(job, out_dir), job)
+    return None if cached is None else {**cached, "from_cache": True}
+
+
+def _cache_path(job: Job, out_dir: str) -> Path:
+    return Path(out_dir) / "episodes" / job.policy / f"{job.key}.json"
+
+
+def _store(job: Job, result, out_dir: str | None) -> dict:
+    """Return the record of a driven episode, written to the cache (with its trace) if any."""
     record = result.metrics.to_dict()
     record["planning_ms"] = result.trace.planning_ms.tolist()
     record["events"] = result.trace.events
@@ -219,7 +275,8 @@ def run_job(job: Job, out_dir: str | None) -> dict:
     record["code_version"] = job.code
     if job.faults is not None:
         record["faults"] = job.fault_record
-    if cache is not None:
+    if out_dir is not None:
+        cache = _cache_path(job, out_dir)
         arrays = result.trace.to_arrays()
         atomic_write(cache.with_suffix(".npz"), lambda tmp: np.savez_compressed(tmp, **arrays))
         if job.video and result.frames:
@@ -228,9 +285,36 @@ def run_job(job: Job, out_dir: str | None) -> dict:
     return {**record, "from_cache": False}
 
 
+def chunks_for(jobs: list[Job], batch: int, workers: int = 1) -> list[list[int]]:
+    """Split job indices into the units a worker runs with :func:`run_jobs`.
+
+    Jobs of one policy (and checkpoint and fault setting) are cut, in their order, into chunks
+    of ``2 * batch``, or fewer so that every worker gets one when there are few jobs; a worker
+    then keeps a full batch most of the time and the workers stay balanced. With
+    ``batch == 1`` every job is its own unit.
+    """
+    if batch == 1:
+        return [[k] for k in range(len(jobs))]
+    groups: dict[tuple, list[int]] = {}
+    for k, job in enumerate(jobs):
+        groups.setdefault((job.policy, job.checkpoint, job.faults), []).append(k)
+    units = []
+    for members in groups.values():
+        size = max(1, min(2 * batch, math.ceil(len(members) / workers)))
+        units += [members[i : i + size] for i in range(0, len(members), size)]
+    return units
+
+
 def _metrics_from_record(record: dict) -> EpisodeMetrics:
     fields = EpisodeMetrics.__dataclass_fields__
     return EpisodeMetrics(**{k: record[k] for k in fields})
+
+
+def run_unit(jobs: list[Job], out_dir: str | None, batch: int) -> list[dict]:
+    """Run one unit of :func:`chunks_for`: a single job, or a chunk in lock-step batches."""
+    if batch == 1:
+        return [run_job(job, out_dir) for job in jobs]
+    return run_jobs(jobs, out_dir, batch)
 
 
 class LocalExecutor:
@@ -241,20 +325,33 @@ class LocalExecutor:
             raise ValueError(f"workers must be at least 1, got {workers}")
         self.workers = workers
 
-    def map(self, jobs: list[Job], out_dir: str | None, progress: Callable[[], None]) -> list[dict]:
-        """Return the records of ``jobs`` in their order."""
-        if self.workers == 1:
-            records = []
-            for job in jobs:
-                records.append(run_job(job, out_dir))
-                progress()
-            return records
+    def map(
+        self,
+        jobs: list[Job],
+        out_dir: str | None,
+        progress: Callable[[int], None],
+        batch: int = 1,
+    ) -> list[dict]:
+        """Return the records of ``jobs`` in their order (``batch`` episodes in lock-step)."""
+        units = chunks_for(jobs, batch, self.workers)
         records: list[dict | None] = [None] * len(jobs)
+        if self.workers == 1:
+            for unit in units:
+                done = run_unit([jobs[k] for k in unit], out_dir, batch)
+                for k, record in zip(unit, done, strict=True):
+                    records[k] = record
+                progress(len(unit))
+            return records  # type: ignore[return-value]
         with ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn")) as pool:
-            futures = {pool.submit(run_job, job, out_dir): i for i, job in enumerate(jobs)}
+            futures = {
+                pool.submit(run_unit, [jobs[k] for k in unit], out_dir, batch): unit
+                for unit in units
+            }
             for future in as_completed(futures):
-                records[futures[future]] = future.result()
-                progress()
+                unit = futures[future]
+                for k, record in zip(unit, future.result(), strict=True):
+                    records[k] = record
+                progress(len(unit))
         return records  # type: ignore[return-value]
 
 
@@ -281,18 +378,27 @@ class RayExecutor:
                 configure_logging=False,
             )
 
-    def map(self, jobs: list[Job], out_dir: str | None, progress: Callable[[], None]) -> list[dict]:
-        """Return the records of ``jobs`` in their order."""
-        remote = self.ray.remote(num_cpus=1)(run_job)
-        refs = [remote.remote(job, out_dir) for job in jobs]
-        index = {ref: i for i, ref in enumerate(refs)}
+    def map(
+        self,
+        jobs: list[Job],
+        out_dir: str | None,
+        progress: Callable[[int], None],
+        batch: int = 1,
+    ) -> list[dict]:
+        """Return the records of ``jobs`` in their order (``batch`` episodes in lock-step)."""
+        remote = self.ray.remote(num_cpus=1)(run_unit)
+        units = chunks_for(jobs, batch, self.workers)
+        refs = [remote.remote([jobs[k] for k in unit], out_dir, batch) for unit in units]
+        index = {ref: unit for ref, unit in zip(refs, units, strict=True)}
         records: list[dict | None] = [None] * len(jobs)
         pending = list(refs)
         while pending:
             done, pending = self.ray.wait(pending, num_returns=1)
             for ref in done:
-                records[index[ref]] = self.ray.get(ref)
-                progress()
+                unit = index[ref]
+                for k, record in zip(unit, self.ray.get(ref), strict=True):
+                    records[k] = record
+                progress(len(unit))
         return records  # type: ignore[return-value]
 
 
@@ -538,6 +644,7 @@ def evaluate(
     checkpoint: str | None = None,
     use_cache: bool = True,
     reference: str = DEFAULT_REFERENCE,
+    batch: int = 1,
 ) -> dict:
     """Run the evaluation and write its outputs; return the ``results.json`` content.
 
@@ -572,6 +679,12 @@ def evaluate(
     reference : str
         The policy ``report.md``'s paired table compares every other policy with (when it was
         evaluated).
+    batch : int
+        Episodes a worker steps in lock-step, their policies deciding together
+        (:func:`sim.runner.run_batch`); 1 is the single path. The episodes are the same
+        either way (bit for bit for the rule-based policies; to float rounding for the
+        learned ones, whose batched networks sum in another order); only the planning
+        latency, shared among the batch, differs.
 
     Returns
     -------
@@ -597,6 +710,8 @@ def evaluate(
     scenarios = canonical
     if faults is not None and not isinstance(faults, FaultConfig):
         raise TypeError(f"faults must be a FaultConfig or None, got {faults!r}")
+    if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
+        raise ValueError(f"batch must be a positive integer, got {batch!r}")
     jobs = build_jobs(
         policies, scenarios, seeds, episodes, videos, faults, checkpoint, use_cache=use_cache
     )
@@ -605,7 +720,9 @@ def evaluate(
     if show_progress:
         bar = tqdm(total=len(jobs), desc="episodes", unit="ep")
     try:
-        records = runner.map(jobs, out_dir, (lambda: bar.update(1)) if bar else (lambda: None))
+        records = runner.map(
+            jobs, out_dir, (lambda n: bar.update(n)) if bar else (lambda n: None), batch=batch
+        )
     finally:
         if bar:
             bar.close()
@@ -650,6 +767,7 @@ def evaluate_faults(
     checkpoint: str | None = None,
     use_cache: bool = True,
     reference: str = DEFAULT_REFERENCE,
+    batch: int = 1,
 ) -> dict:
     """Run :func:`evaluate` once per fault setting and summarise the driving scores.
 
@@ -660,7 +778,7 @@ def evaluate_faults(
     Parameters
     ----------
     policies, scenarios, seeds, episodes, workers, executor, videos, show_progress, checkpoint,
-    use_cache, reference
+    use_cache, reference, batch
         As for :func:`evaluate`.
     out_dir : str or None
         The sweep directory; ``None`` writes nothing.
@@ -705,6 +823,7 @@ def evaluate_faults(
             checkpoint=checkpoint,
             use_cache=use_cache,
             reference=reference,
+            batch=batch,
         )
     first = next(iter(by_label.values()))
     names = list(first["policies"])

@@ -8,6 +8,9 @@ from pathlib import Path
 DEFAULT_COMPARISON = "expert,traj+pid,traj+ctrl,dp-traj,mpc-projection,hydranext"
 """What ``hydranext eval`` compares without ``--policy``."""
 
+DEFAULT_BATCH = 1
+"""Episodes a worker of ``hydranext eval`` steps in lock-step unless ``--batch`` says."""
+
 DEFAULT_REFERENCE = "traj+pid"
 """The policy the paired tables compare with (Hydra-MDP's way of driving)."""
 

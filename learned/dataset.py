@@ -36,6 +36,13 @@ def observation_batch(observation: Observation) -> dict[str, torch.Tensor]:
     return {key: value[None] for key, value in to_tensors(arrays, MODEL_INPUTS).items()}
 
 
+def collate(batches: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+    """Stack model-input batches along the batch axis (one batch is returned as it is)."""
+    if len(batches) == 1:
+        return batches[0]
+    return {key: torch.cat([b[key] for b in batches]) for key in batches[0]}
+
+
 def episode_split(
     arrays: dict[str, np.ndarray], val_fraction: float, seed: int
 ) -> tuple[np.ndarray, np.ndarray]:

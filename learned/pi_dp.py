@@ -197,6 +197,21 @@ def _deterministic_ddim(sched: DDIMScheduler, eta: float) -> list[tuple] | None:
     return coefficients
 
 
+def _initial_noise(shape: tuple, generator, tokens: Tensor) -> Tensor:
+    """Draw the initial noise, from one generator or one generator per sample."""
+    if not isinstance(generator, list):
+        device = generator.device if generator is not None else tokens.device
+        return torch.randn(shape, generator=generator, device=device, dtype=tokens.dtype)
+    if len(generator) != shape[0]:
+        raise ValueError(f"need one generator per sample ({shape[0]}), got {len(generator)}")
+    return torch.cat(
+        [
+            torch.randn((1, *shape[1:]), generator=g, device=g.device, dtype=tokens.dtype)
+            for g in generator
+        ]
+    )
+
+
 def encode_actions(ctrl_seq: Tensor) -> Tensor:
     """Control tuples (..., 3) = (brake, throttle, steer) -> actions (..., 2).
 
@@ -412,7 +427,7 @@ class DiffusionPolicy(nn.Module):
         pad_mask: Tensor,
         ego_token: Tensor,
         num_proposals: int | None = None,
-        generator: torch.Generator | None = None,
+        generator: torch.Generator | list[torch.Generator] | None = None,
         scheduler: DDPMScheduler | DDIMScheduler | None = None,
     ) -> Tensor:
         """Denoise N proposals per sample.
@@ -425,9 +440,12 @@ class DiffusionPolicy(nn.Module):
         ego_token : Tensor, shape (B, d)
         num_proposals : int, optional
             N (``cfg.num_proposals`` otherwise).
-        generator : torch.Generator, optional
+        generator : torch.Generator or list of torch.Generator, optional
             Source of the initial noise and of the DDPM step noise; the same seed gives the same
-            proposals.
+            proposals. A list holds one generator per sample: sample ``b``'s noise is drawn
+            from ``generator[b]`` alone, as a batch of one would draw it, so that a batch of
+            episodes gets each episode's own proposals (deterministic samplers only: DDIM with
+            eta 0).
         scheduler : diffusers.DDPMScheduler or diffusers.DDIMScheduler, optional
             Sample with this scheduler, at the timesteps it is set to, instead of
             :attr:`sampler` (another sampler or step count for one caller, without changing
@@ -444,9 +462,8 @@ class DiffusionPolicy(nn.Module):
         check_positive_int("num_proposals", n)
         b = tokens.shape[0]
         shape = (b, n, c.horizon, c.action_dim)
-        gen_device = generator.device if generator is not None else tokens.device
-        x = torch.randn(shape, generator=generator, device=gen_device, dtype=tokens.dtype)
-        x = x.to(tokens.device) * self.sampler.init_noise_sigma
+        x = _initial_noise(shape, generator, tokens).to(tokens.device)
+        x = x * self.sampler.init_noise_sigma
         if scheduler is None:
             sched = self.sampler
             if sched.num_inference_steps != c.inference_steps:
@@ -461,6 +478,11 @@ class DiffusionPolicy(nn.Module):
                 raise ValueError("scheduler has no timesteps; call its set_timesteps first")
             sched = scheduler
         ddim = isinstance(sched, DDIMScheduler)
+        if isinstance(generator, list) and not (ddim and c.ddim_eta == 0):
+            raise ValueError(
+                "one generator per sample needs a deterministic sampler (DDIM, eta 0): the "
+                "scheduler's step noise takes one generator"
+            )
         kvs, bias = self._scene(tokens, pad_mask, n)
         # the conditions of all denoising steps at once
         offset, shifts = self._conditions(sched.timesteps.to(x.device), ego_token)

@@ -49,7 +49,7 @@ from controllers.pid import PIDTracker
 from controllers.registry import TRACKER_NAMES, make_tracker
 from dynamics import Control
 from dynamics.frames import ego_to_world
-from learned.dataset import observation_batch
+from learned.dataset import collate, observation_batch
 from learned.model import HydraModel
 from learned.pi_dp import SAMPLERS, decode_actions
 from learned.schema import TRAJ_DT, TRAJ_STEPS
@@ -305,28 +305,64 @@ class ProposalSampling:
         self.generator = torch.Generator().manual_seed(int(seed))
 
     def _proposals(self, scene) -> np.ndarray:
-        """Return the N decoded proposals as 10 Hz controls (may contain NaN).
+        """Return the N decoded proposals of a batch of one as 10 Hz controls (may hold NaN).
 
         ``(N, horizon * hold, 3)``: pi_dp's sequences at its own rate
         (``dp_config.frequency_hz``), each tuple held for ``hold`` = 10 / rate steps of 0.1 s
         (:func:`planner.refinement.to_policy_rate`), so that every consumer rolls them out as
         10 Hz controls.
         """
-        return to_policy_rate(self._raw_proposals(scene), self.dp_config.frequency_hz)
+        return self._proposal_batch([self], scene)[0]
 
-    def _raw_proposals(self, scene) -> np.ndarray:
-        """Return the N decoded proposals ``(N, horizon, 3)`` at pi_dp's rate (may hold NaN)."""
+    def _proposal_batch(self, policies, scene) -> np.ndarray:
+        """Return each episode's N proposals as 10 Hz controls, ``(B, N, horizon * hold, 3)``.
+
+        ``policies`` are the batch's episodes (sharing this policy's model and settings); each
+        one's noise comes from its own generator, so an episode gets the proposals it would get
+        alone. A stochastic sampler (DDPM) is sampled episode by episode for that reason.
+        """
+        raw = self._raw_proposal_batch(policies, scene)
+        return np.stack([to_policy_rate(r, self.dp_config.frequency_hz) for r in raw])
+
+    def _raw_proposal_batch(self, policies, scene) -> np.ndarray:
+        """Return each episode's N decoded proposals ``(B, N, horizon, 3)`` at pi_dp's rate."""
         n = self.dp_config.num_proposals
         if getattr(self, "proposal_source", "dp") == "ctrl":
             ctrl = self.model.pi_ctrl
             decoded = dict(ctrl.decode(ctrl(*scene)))
-            decoded["throttle_bins"] = ctrl.cfg.throttle_bins
-            decoded["steer_bins"] = ctrl.cfg.steer_bins
-            return control_decoder_proposals(decoded, n, self.dp_config.horizon)
-        actions = self.model.pi_dp.sample(
-            *scene, num_proposals=n, generator=self.generator, scheduler=self._scheduler
-        )
-        return decode_actions(actions)[0].numpy().astype(float)
+            out = []
+            for b in range(len(policies)):
+                one = {k: v[b : b + 1] for k, v in decoded.items()}
+                one["throttle_bins"] = ctrl.cfg.throttle_bins
+                one["steer_bins"] = ctrl.cfg.steer_bins
+                out.append(control_decoder_proposals(one, n, self.dp_config.horizon))
+            return np.stack(out)
+        dp = self.model.pi_dp
+        deterministic = self.dp_config.sampler == "ddim" and self.dp_config.ddim_eta == 0
+        if len(policies) == 1 or deterministic:
+            generator = (
+                policies[0].generator if len(policies) == 1 else [p.generator for p in policies]
+            )
+            actions = dp.sample(
+                *scene, num_proposals=n, generator=generator, scheduler=self._scheduler
+            )
+        else:
+            actions = torch.cat(
+                [
+                    dp.sample(
+                        *(part[b : b + 1] for part in scene),
+                        num_proposals=n,
+                        generator=p.generator,
+                        scheduler=self._scheduler,
+                    )
+                    for b, p in enumerate(policies)
+                ]
+            )
+        return decode_actions(actions).numpy().astype(float)
+
+    def _raw_proposals(self, scene) -> np.ndarray:
+        """Return the N decoded proposals ``(N, horizon, 3)`` of a batch of one."""
+        return self._raw_proposal_batch([self], scene)[0]
 
 
 class HydraNeXtPolicy(ProposalSampling, LearnedPolicy):
@@ -382,54 +418,132 @@ class HydraNeXtPolicy(ProposalSampling, LearnedPolicy):
         self._seed(context.seed)
         self.last = None
 
-    def _controls(self, scene) -> np.ndarray:
-        """pi_ctrl's tuples, at this policy's brake threshold (the checkpoint's by default)."""
-        ctrl = self.model.pi_ctrl
-        decoded = ctrl.decode(ctrl(*scene), brake_threshold=self.config.brake_threshold)
-        return decoded["controls"][0].numpy().astype(float)
-
     # ------------------------------------------------------------------ branches
-    def _branch(self, name: str, fn, fallbacks: list[str], timings: dict, key: str):
+    @staticmethod
+    def _branch(name: str, fn, fallbacks: list[list[str]], timings: dict, key: str):
+        """Run ``fn`` for the batch; a failure is every episode's fallback, never an exception."""
         start = time.perf_counter()
         try:
             value = fn()
         except Exception as exc:  # noqa: BLE001 - a failing branch must not end the episode
-            fallbacks.append(f"{name} failed: {type(exc).__name__}: {exc}")
+            for lane in fallbacks:
+                lane.append(f"{name} failed: {type(exc).__name__}: {exc}")
             value = None
         timings[key] = 1e3 * (time.perf_counter() - start)
         return value
 
     def act(self, observation: Observation, context: EpisodeContext) -> PolicyOutput:
         """Run the branches, refine, and fall back as described in the module docstring."""
-        cfg = self.refinement
-        fallbacks: list[str] = []
+        return self.act_batch([self], [observation], [context])[0]
+
+    @classmethod
+    def act_batch(cls, policies, observations, contexts) -> list[PolicyOutput]:
+        """Decide for several episodes with one network pass per branch for all of them.
+
+        The encoder, pi_traj, pi_ctrl and pi_dp run once on the stacked observations; each
+        episode's proposals come from its own generator (as a batch of one draws them); T's
+        tracker, the refinement and the guard run per episode, on that episode's slice. A
+        batch of one is :meth:`act`. Episodes whose policies differ in model, config or class
+        are decided in groups of equals. The network stages' wall time is shared equally
+        among the episodes of the batch in their ``last.timings_ms``.
+
+        Parameters
+        ----------
+        policies : sequence of HydraNeXtPolicy
+            One per episode.
+        observations, contexts : sequence
+            Aligned with ``policies``.
+        """
+        outs: list[PolicyOutput | None] = [None] * len(policies)
+        groups: dict[tuple, list[int]] = {}
+        for b, (policy, observation) in enumerate(zip(policies, observations, strict=True)):
+            if not np.isfinite(float(observation.ego_state[3])):
+                record = StepRecord(SAFE_CONTROL, fallbacks=["non-finite ego speed"])
+                outs[b] = policy._finish(record, {})
+                continue
+            key = (type(policy), id(policy.model), policy.config)
+            groups.setdefault(key, []).append(b)
+        for members in groups.values():
+            lanes = [policies[b] for b in members]
+            stages = cls._networks(lanes, [observations[b] for b in members])
+            for b, policy, stage in zip(members, lanes, stages, strict=True):
+                outs[b] = policy._decide(observations[b], *stage)
+        return outs  # type: ignore[return-value]
+
+    @staticmethod
+    def _networks(policies, observations) -> list[tuple]:
+        """Run the branches for a batch of episodes whose policies share model and config.
+
+        Returns, per episode, ``(anchor, traj, ctrl, props, fallbacks, timings)``; a branch
+        that failed or was not needed gives None.
+        """
+        lead = policies[0]
+        cfg, model, count = lead.refinement, lead.model, len(policies)
+        fallbacks: list[list[str]] = [[] for _ in policies]
         timings: dict[str, float] = {}
-        speed = float(observation.ego_state[3])
-        if not np.isfinite(speed):
-            return self._finish(StepRecord(SAFE_CONTROL, fallbacks=["non-finite ego speed"]), {})
-        anchor = traj = ctrl = props = None
+        picked = ctrl = props = None
         with torch.inference_mode():
-            scene = self._branch(
-                "encoder",
-                lambda: self.model.encoder(observation_batch(observation)),
-                fallbacks,
-                timings,
-                "encoder",
+            batch = collate([observation_batch(o) for o in observations])
+            scene = lead._branch(
+                "encoder", lambda: model.encoder(batch), fallbacks, timings, "encoder"
             )
             if scene is not None:
-                picked = self._branch(
-                    "pi_traj", lambda: self._trajectory(scene), fallbacks, timings, "pi_traj"
+                picked = lead._branch(
+                    "pi_traj", lambda: lead._trajectories(scene), fallbacks, timings, "pi_traj"
                 )
-                if picked is not None:
-                    anchor, traj = picked
                 if cfg.needs_ctrl:
-                    ctrl = self._branch(
-                        "pi_ctrl", lambda: self._controls(scene), fallbacks, timings, "pi_ctrl"
+                    ctrl = lead._branch(
+                        "pi_ctrl", lambda: lead._control_batch(scene), fallbacks, timings, "pi_ctrl"
                     )
                 if cfg.needs_proposals:
-                    props = self._branch(
-                        "pi_dp", lambda: self._proposals(scene), fallbacks, timings, "pi_dp"
+                    props = lead._branch(
+                        "pi_dp",
+                        lambda: lead._proposal_batch(policies, scene),
+                        fallbacks,
+                        timings,
+                        "pi_dp",
                     )
+        shared = {key: value / count for key, value in timings.items()}
+        return [
+            (
+                None if picked is None else int(picked[0][b]),
+                None if picked is None else picked[1][b],
+                None if ctrl is None else ctrl[b],
+                None if props is None else props[b],
+                fallbacks[b],
+                dict(shared),
+            )
+            for b in range(count)
+        ]
+
+    def _trajectories(self, scene) -> tuple[np.ndarray, np.ndarray]:
+        """pi_traj's selected anchors ``(B,)`` and their ego-frame waypoints ``(B, 6, 2)``."""
+        index, traj = self.model.pi_traj.select(self.model.pi_traj(*scene))
+        return index.numpy(), traj.numpy().astype(float)
+
+    def _control_batch(self, scene) -> np.ndarray:
+        """pi_ctrl's tuples ``(B, steps, 3)`` at this policy's brake threshold."""
+        ctrl = self.model.pi_ctrl
+        decoded = ctrl.decode(ctrl(*scene), brake_threshold=self.config.brake_threshold)
+        return decoded["controls"].numpy().astype(float)
+
+    def _controls(self, scene) -> np.ndarray:
+        """pi_ctrl's tuples for a batch of one, ``(steps, 3)``."""
+        return self._control_batch(scene)[0]
+
+    def _decide(
+        self,
+        observation: Observation,
+        anchor: int | None,
+        traj: np.ndarray | None,
+        ctrl: np.ndarray | None,
+        props: np.ndarray | None,
+        fallbacks: list[str],
+        timings: dict[str, float],
+    ) -> PolicyOutput:
+        """Track T, refine and guard for one episode, from its slice of the branches."""
+        cfg = self.refinement
+        speed = float(observation.ego_state[3])
         if traj is not None and not all_finite(traj):
             fallbacks.append("pi_traj returned a non-finite trajectory")
             traj = None
@@ -445,12 +559,9 @@ class HydraNeXtPolicy(ProposalSampling, LearnedPolicy):
         pid = None
         t_name = "PID(T)" if self._tracker is None else f"{self.config.tracker}(T)"
         if traj is not None:
+            lane = [fallbacks]
             pid = self._branch(
-                t_name,
-                lambda: self._track_t(traj, observation, speed),
-                fallbacks,
-                timings,
-                "pid",
+                t_name, lambda: self._track_t(traj, observation, speed), lane, timings, "pid"
             )
         record = StepRecord(SAFE_CONTROL, None, traj, ctrl, props, pid, timings, fallbacks)
         info: dict = {"anchor": anchor}

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -69,7 +70,9 @@ class Policy(ABC):
     """A closed-loop driving policy.
 
     Subclasses set :attr:`name` and implement :meth:`act`; :meth:`reset` is called before each
-    episode.
+    episode. One instance drives one episode at a time; a batched runner drives several
+    episodes in lock-step, one instance each, and asks them together through
+    :meth:`act_batch`, which a policy with networks overrides to run them once per batch.
     """
 
     name: str = "policy"
@@ -81,3 +84,29 @@ class Policy(ABC):
     @abstractmethod
     def act(self, observation: Observation, context: EpisodeContext) -> PolicyOutput:
         """Return the decision for the current step."""
+
+    @classmethod
+    def act_batch(
+        cls,
+        policies: Sequence[Policy],
+        observations: Sequence[Observation],
+        contexts: Sequence[EpisodeContext],
+    ) -> list[PolicyOutput]:
+        """Return the decisions of several episodes' policies (instances of this class).
+
+        The default asks each policy alone, so batching never changes a decision; a policy
+        whose networks gain from a batch overrides it with one network call for all.
+
+        Parameters
+        ----------
+        policies : sequence of Policy
+            One instance per episode.
+        observations, contexts : sequence
+            Each episode's observation and context, aligned with ``policies``.
+        """
+        if not len(policies) == len(observations) == len(contexts):
+            raise ValueError(
+                f"act_batch needs aligned sequences, got {len(policies)} policies, "
+                f"{len(observations)} observations and {len(contexts)} contexts"
+            )
+        return [p.act(o, c) for p, o, c in zip(policies, observations, contexts, strict=True)]

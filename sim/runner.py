@@ -1,8 +1,10 @@
-"""Run one closed-loop episode: observe, ask the policy, actuate, step, score."""
+"""Run closed-loop episodes: observe, ask the policy, actuate, step, score; one or a batch."""
 
 from __future__ import annotations
 
 import time
+from collections import deque
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -12,7 +14,7 @@ from sim.faults import FaultConfig, FaultInjector
 from sim.infractions import InfractionMonitor, traffic_speed
 from sim.metrics import EpisodeMetrics, EpisodeTrace, Infraction, score_episode
 from sim.observation import ObservationBuilder
-from sim.policy import EpisodeContext, Policy
+from sim.policy import EpisodeContext, Policy, PolicyOutput
 from sim.scenarios import make_env
 
 POLICY_FREQUENCY = 10
@@ -26,6 +28,175 @@ class EpisodeResult:
     trace: EpisodeTrace
     metrics: EpisodeMetrics
     frames: list[np.ndarray] = field(default_factory=list)
+
+
+class Episode:
+    """One closed-loop episode stepped from outside: observe, let a policy decide, apply.
+
+    :func:`run_episode` drives one with one policy; a batched runner drives several in
+    lock-step and asks their policies together (:meth:`sim.policy.Policy.act_batch`). Both go
+    through the same steps in the same order, so a policy sees the same episode either way.
+
+    Parameters
+    ----------
+    policy : Policy
+        The driver of this episode; it is reset here, with the episode's context.
+    scenario_id, seed, simulation_frequency, render, actuation, faults
+        As for :func:`run_episode`.
+
+    Attributes
+    ----------
+    context : EpisodeContext
+        What the policy may know about the episode.
+    done : bool
+        Whether the episode has ended (:meth:`result` then scores it).
+    """
+
+    def __init__(
+        self,
+        policy: Policy,
+        scenario_id: str,
+        seed: int,
+        *,
+        simulation_frequency: int = 10,
+        render: bool = False,
+        actuation: ActuationMap | None = None,
+        faults: FaultConfig | None = None,
+    ) -> None:
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+        if faults is not None and not isinstance(faults, FaultConfig):
+            raise TypeError(f"faults must be a FaultConfig or None, got {faults!r}")
+        self.policy, self.scenario_id, self.seed = policy, scenario_id, int(seed)
+        self.render = render
+        self.env = make_env(
+            scenario_id,
+            render_mode="rgb_array" if render else None,
+            simulation_frequency=simulation_frequency,
+        )
+        self.amap = (
+            actuation if actuation is not None else ActuationMap(VehicleParams.highway_env())
+        )
+        try:
+            self._start(faults)
+        except BaseException:
+            self.env.close()
+            raise
+
+    def _start(self, faults: FaultConfig | None) -> None:
+        env = self.env
+        env.reset(seed=self.seed)
+        self.core = core = env.unwrapped
+        self.spec = core.scenario_spec
+        self.route = route = core.route
+        self.context = EpisodeContext(self.scenario_id, route, DT, self.seed, env=core)
+        self.builder = ObservationBuilder()
+        self.monitor = InfractionMonitor(self.spec, DT)
+        self.policy.reset(self.context)
+        self.injector = (
+            None if faults is None else FaultInjector(faults, self.seed, DT, self.amap.vehicle)
+        )
+        ego = core.ego
+        self.s_now = float(route.project(ego.position)[0])
+        self.states = [np.array([*ego.position, ego.heading, ego.speed], dtype=float)]
+        self.route_s = [self.s_now]
+        self.traffic = [traffic_speed(core.road, ego)]
+        self.controls: list[np.ndarray] = []
+        self.planning_ms: list[float] = []
+        self.events: list[dict] = []
+        self.frames: list[np.ndarray] = []
+        self.termination = "timeout"
+        self.step = 0
+        self.done = False
+
+    def observe(self):
+        """Return the observation the policy decides on now (through the faults, if any)."""
+        core, step = self.core, self.step
+        if self.injector is None:
+            return self.builder.build(core.road, core.ego, self.route, time=step * DT, dt=DT)
+        observation = self.injector.observe(
+            self.builder, core.road, core.ego, self.route, step * DT, step
+        )
+        self.events.extend(self.injector.pop_events())
+        return observation
+
+    def apply(self, out: PolicyOutput, planning_ms: float) -> None:
+        """Record the policy's decision, actuate it and step the simulator once.
+
+        Parameters
+        ----------
+        out : PolicyOutput
+            The decision for the observation of :meth:`observe`.
+        planning_ms : float
+            The wall time the decision took [ms].
+        """
+        step, core, amap = self.step, self.core, self.amap
+        self.planning_ms.append(planning_ms)
+        if "fallback" in out.info:
+            self.events.append({"step": step, "fallback": out.info["fallback"]})
+        if "guard" in out.info:
+            self.events.append({"step": step, "guard": out.info["guard"]})
+        if self.injector is not None:
+            out = self.injector.command(out, step)
+            self.events.extend(self.injector.pop_events())
+        ego = core.ego
+        speed = float(ego.speed)
+        if out.control is not None:
+            control = out.control
+            accel, wheel = amap.to_physical(control.as_array(), speed)
+        else:
+            accel, wheel = float(out.accel), float(out.wheel_angle)
+            tup = amap.to_control_tuple(accel, wheel, speed)
+            control = Control(int(tup[0]), float(tup[1]), float(tup[2]))
+        self.controls.append(control.as_array())
+        action = amap.to_env_action(accel, wheel)
+        if self.injector is not None:
+            self.injector.applied(*amap.from_env_action(action))
+        _, _, terminated, truncated, info = self.env.step(action)
+        self.step = step = step + 1
+        ego = core.ego
+        self.s_now = float(self.route.project(ego.position, s_hint=self.s_now)[0])
+        self.states.append(np.array([*ego.position, ego.heading, ego.speed], dtype=float))
+        self.route_s.append(self.s_now)
+        self.traffic.append(traffic_speed(core.road, ego))
+        self.monitor.update(core, self.s_now, step * DT)
+        if self.render:
+            self.frames.append(self.env.render())
+        if terminated or truncated:
+            self.termination = info.get("termination", "timeout" if truncated else "crashed")
+            self.done = True
+
+    def result(self) -> EpisodeResult:
+        """Score the finished episode and close its environment."""
+        try:
+            if self.injector is not None:
+                self.events.append({"step": self.step, "faults": self.injector.summary()})
+            infractions = list(self.monitor.infractions)
+            if self.termination == "timeout":
+                infractions.append(Infraction("timeout", self.step * DT, "time limit reached"))
+            trace = EpisodeTrace(
+                scenario_id=self.scenario_id,
+                group=self.spec.group,
+                policy=getattr(self.policy, "name", type(self.policy).__name__),
+                seed=self.seed,
+                dt=DT,
+                states=np.array(self.states),
+                controls=np.array(self.controls).reshape(-1, 3),
+                route_s=np.array(self.route_s),
+                goal_s=float(self.route.goal_s),
+                traffic_speed=np.array(self.traffic),
+                planning_ms=np.array(self.planning_ms),
+                infractions=infractions,
+                termination=self.termination,
+                events=self.events,
+            )
+            return EpisodeResult(trace, score_episode(trace), self.frames)
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        """Close the environment (idempotent)."""
+        self.env.close()
 
 
 def run_episode(
@@ -63,97 +234,105 @@ def run_episode(
     -------
     EpisodeResult
     """
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
-    if faults is not None and not isinstance(faults, FaultConfig):
-        raise TypeError(f"faults must be a FaultConfig or None, got {faults!r}")
-    env = make_env(
+    episode = Episode(
+        policy,
         scenario_id,
-        render_mode="rgb_array" if render else None,
+        seed,
         simulation_frequency=simulation_frequency,
+        render=render,
+        actuation=actuation,
+        faults=faults,
     )
-    amap = actuation if actuation is not None else ActuationMap(VehicleParams.highway_env())
     try:
-        env.reset(seed=int(seed))
-        core = env.unwrapped
-        spec = core.scenario_spec
-        route = core.route
-        context = EpisodeContext(scenario_id, route, DT, int(seed), env=core)
-        builder = ObservationBuilder()
-        monitor = InfractionMonitor(spec, DT)
-        policy.reset(context)
-        injector = None if faults is None else FaultInjector(faults, int(seed), DT, amap.vehicle)
-
-        ego = core.ego
-        s_now = float(route.project(ego.position)[0])
-        states = [np.array([*ego.position, ego.heading, ego.speed], dtype=float)]
-        route_s = [s_now]
-        traffic = [traffic_speed(core.road, ego)]
-        controls, planning_ms, events, frames = [], [], [], []
-        termination = "timeout"
-        step = 0
-        while True:
-            if injector is None:
-                observation = builder.build(core.road, ego, route, time=step * DT, dt=DT)
-            else:
-                observation = injector.observe(builder, core.road, ego, route, step * DT, step)
-                events.extend(injector.pop_events())
+        while not episode.done:
+            observation = episode.observe()
             start = time.perf_counter()
-            out = policy.act(observation, context)
-            planning_ms.append(1e3 * (time.perf_counter() - start))
-            if "fallback" in out.info:
-                events.append({"step": step, "fallback": out.info["fallback"]})
-            if "guard" in out.info:
-                events.append({"step": step, "guard": out.info["guard"]})
-            if injector is not None:
-                out = injector.command(out, step)
-                events.extend(injector.pop_events())
-            speed = float(ego.speed)
-            if out.control is not None:
-                control = out.control
-                accel, wheel = amap.to_physical(control.as_array(), speed)
-            else:
-                accel, wheel = float(out.accel), float(out.wheel_angle)
-                tup = amap.to_control_tuple(accel, wheel, speed)
-                control = Control(int(tup[0]), float(tup[1]), float(tup[2]))
-            controls.append(control.as_array())
-            action = amap.to_env_action(accel, wheel)
-            if injector is not None:
-                injector.applied(*amap.from_env_action(action))
-            _, _, terminated, truncated, info = env.step(action)
-            step += 1
-            ego = core.ego
-            s_now = float(route.project(ego.position, s_hint=s_now)[0])
-            states.append(np.array([*ego.position, ego.heading, ego.speed], dtype=float))
-            route_s.append(s_now)
-            traffic.append(traffic_speed(core.road, ego))
-            monitor.update(core, s_now, step * DT)
-            if render:
-                frames.append(env.render())
-            if terminated or truncated:
-                termination = info.get("termination", "timeout" if truncated else "crashed")
-                break
-        if injector is not None:
-            events.append({"step": step, "faults": injector.summary()})
-        infractions = list(monitor.infractions)
-        if termination == "timeout":
-            infractions.append(Infraction("timeout", step * DT, "time limit reached"))
-        trace = EpisodeTrace(
-            scenario_id=scenario_id,
-            group=spec.group,
-            policy=getattr(policy, "name", type(policy).__name__),
-            seed=int(seed),
-            dt=DT,
-            states=np.array(states),
-            controls=np.array(controls).reshape(-1, 3),
-            route_s=np.array(route_s),
-            goal_s=float(route.goal_s),
-            traffic_speed=np.array(traffic),
-            planning_ms=np.array(planning_ms),
-            infractions=infractions,
-            termination=termination,
-            events=events,
-        )
-        return EpisodeResult(trace, score_episode(trace), frames)
+            out = policy.act(observation, episode.context)
+            episode.apply(out, 1e3 * (time.perf_counter() - start))
+        return episode.result()
     finally:
-        env.close()
+        episode.close()
+
+
+def run_batch(
+    episodes: Sequence[tuple[str, int]],
+    make_policy: Callable[[], Policy],
+    batch: int,
+    *,
+    simulation_frequency: int = 10,
+    actuation: ActuationMap | None = None,
+    faults: FaultConfig | None = None,
+) -> Iterator[tuple[int, EpisodeResult]]:
+    """Drive ``episodes`` in lock-step, ``batch`` at a time, and yield each as it ends.
+
+    Every step, each running episode is observed, their policies decide together
+    (:meth:`Policy.act_batch`: one network pass for the batch where a policy supports it),
+    and each episode is stepped. A finished episode leaves the batch and the next one joins,
+    so the batch stays full while episodes remain. Each episode has its own policy instance,
+    environment and seeds, and goes through :class:`Episode` as :func:`run_episode` does; its
+    planning time per step is the batch call's wall time shared equally among the episodes.
+
+    Parameters
+    ----------
+    episodes : sequence of (scenario_id, seed)
+        What to drive, in order of joining the batch.
+    make_policy : callable
+        Returns a fresh policy instance for one episode.
+    batch : int
+        Episodes stepped together (at least 1; 1 is the single path).
+    simulation_frequency, actuation, faults
+        As for :func:`run_episode`, for every episode.
+
+    Yields
+    ------
+    (index, EpisodeResult)
+        The index of the episode in ``episodes`` and its result, in order of finishing.
+    """
+    if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
+        raise ValueError(f"batch must be a positive integer, got {batch!r}")
+    pending = deque(enumerate(episodes))
+    active: list[tuple[int, Episode]] = []
+    try:
+        while pending or active:
+            while pending and len(active) < batch:
+                index, (scenario_id, seed) = pending.popleft()
+                episode = Episode(
+                    make_policy(),
+                    scenario_id,
+                    seed,
+                    simulation_frequency=simulation_frequency,
+                    actuation=actuation,
+                    faults=faults,
+                )
+                active.append((index, episode))
+            observations = [episode.observe() for _, episode in active]
+            outputs, planning_ms = _decide_together([e for _, e in active], observations)
+            for (_, episode), out, ms in zip(active, outputs, planning_ms, strict=True):
+                episode.apply(out, ms)
+            finished = [(i, e) for i, e in active if e.done]
+            active = [(i, e) for i, e in active if not e.done]
+            for index, episode in finished:
+                yield index, episode.result()
+    finally:
+        for _, episode in active:
+            episode.close()
+
+
+def _decide_together(episodes: list[Episode], observations: list) -> tuple[list, list[float]]:
+    """Ask the episodes' policies together, one ``act_batch`` per policy class."""
+    outputs: list[PolicyOutput | None] = [None] * len(episodes)
+    planning_ms = [0.0] * len(episodes)
+    by_class: dict[type, list[int]] = {}
+    for k, episode in enumerate(episodes):
+        by_class.setdefault(type(episode.policy), []).append(k)
+    for cls, members in by_class.items():
+        start = time.perf_counter()
+        decided = cls.act_batch(
+            [episodes[k].policy for k in members],
+            [observations[k] for k in members],
+            [episodes[k].context for k in members],
+        )
+        share = 1e3 * (time.perf_counter() - start) / len(members)
+        for k, out in zip(members, decided, strict=True):
+            outputs[k], planning_ms[k] = out, share
+    return outputs, planning_ms

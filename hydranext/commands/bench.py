@@ -6,7 +6,7 @@ import argparse
 
 from hydranext.commands.common import pin_threads, user_error
 
-TARGETS = ("trackers", "planner", "sim", "estimation")
+TARGETS = ("trackers", "planner", "sim", "estimation", "throughput")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -24,6 +24,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--policies", help="comma-separated policies (sim benchmark)")
     parser.add_argument(
         "--seeds", help="episode seeds, e.g. 5000-5002 (estimation benchmark; default 5000)"
+    )
+    parser.add_argument(
+        "--policy", default="hydranext", help="throughput: the policy (%(default)s)"
+    )
+    parser.add_argument(
+        "--batch", type=int, default=16, help="throughput: the batched path's batch (%(default)s)"
+    )
+    parser.add_argument(
+        "--workers", type=int, default=2, help="throughput: busy workers (%(default)s)"
+    )
+    parser.add_argument(
+        "--episodes", type=int, default=2, help="throughput: seeds per scenario (%(default)s)"
     )
     parser.set_defaults(func=run)
 
@@ -47,6 +59,13 @@ def run(args: argparse.Namespace) -> int:
         from bench import planner
 
         planner.main(args.json, args.repeats)
+    elif args.target == "throughput":
+        from bench import throughput
+
+        for flag, value in (("--batch", args.batch), ("--workers", args.workers)):
+            if value < 1:
+                return user_error(f"{flag} must be at least 1, got {value}")
+        throughput.main(args.json, args.policy, args.batch, args.workers, args.episodes)
     else:
         from bench import estimation
         from sim.seeds import VALIDATION_SEEDS, parse_seeds

@@ -6,7 +6,12 @@ import argparse
 from pathlib import Path
 
 from hydranext.commands.common import pin_threads, user_error
-from hydranext.studies import DEFAULT_COMPARISON, DEFAULT_REFERENCE, FULL_TABLE_EXTRA
+from hydranext.studies import (
+    DEFAULT_BATCH,
+    DEFAULT_COMPARISON,
+    DEFAULT_REFERENCE,
+    FULL_TABLE_EXTRA,
+)
 from sim.seeds import SPLITS
 
 
@@ -38,7 +43,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         "(development), test (the published table only) (default: %(default)s)",
     )
     ev.add_argument("--seeds", default=None, help="'A-B' (inclusive) or 'A,B,C'; overrides --split")
-    ev.add_argument("--workers", type=int, default=1, help="parallel episodes")
+    ev.add_argument("--workers", type=int, default=1, help="parallel worker processes")
+    ev.add_argument(
+        "--batch",
+        type=int,
+        default=DEFAULT_BATCH,
+        help="episodes each worker steps in lock-step, their policies deciding together "
+        "(1: one at a time; default: %(default)s)",
+    )
     ev.add_argument("--executor", choices=["local", "ray"], default="local")
     ev.add_argument(
         "--no-cache",
@@ -117,6 +129,7 @@ def run(args: argparse.Namespace) -> int:
     for flag, value, low in (
         ("--episodes", args.episodes, 1),
         ("--workers", args.workers, 1),
+        ("--batch", args.batch, 1),
         ("--video", args.video, 0),
     ):
         if value is not None and value < low:
@@ -132,6 +145,7 @@ def run(args: argparse.Namespace) -> int:
         "videos": args.video,
         "checkpoint": checkpoint,
         "use_cache": not args.no_cache,
+        "batch": args.batch,
         "reference": args.reference,
     }
     if fault_settings != [None]:

@@ -101,6 +101,22 @@ def test_worker_count_does_not_change_outputs(baseline, tmp_path):
     assert_same_outputs(baseline, tmp_path)
 
 
+def test_batched_path_gives_the_same_outputs(baseline, tmp_path):
+    """Rule-based policies in lock-step batches: the same episodes, bit for bit."""
+    _run(tmp_path, workers=1, batch=2)
+    assert_same_outputs(baseline, tmp_path)
+
+
+def test_batched_chunks_keep_one_policy_each():
+    from hydranext.evaluate import chunks_for
+
+    jobs = build_jobs(POLICIES, SCENARIOS, [EVAL_SEEDS[0], EVAL_SEEDS[1], EVAL_SEEDS[2]], None)
+    units = chunks_for(jobs, 2)
+    assert sorted(k for unit in units for k in unit) == list(range(len(jobs)))
+    assert all(len({jobs[k].policy for k in unit}) == 1 and len(unit) <= 4 for unit in units)
+    assert chunks_for(jobs, 1) == [[k] for k in range(len(jobs))]
+
+
 def test_ray_executor_gives_the_same_outputs(baseline, tmp_path, ray_module):
     ray, started = ray_module
     _run(tmp_path, workers=2, executor="ray")

@@ -326,3 +326,23 @@ def test_failing_guard_keeps_the_control_and_says_so(checkpoint, scene, monkeypa
     policy.reset(context)
     out = policy.act(observation, context)
     assert out.control == expected and "guard failed: RuntimeError: boom" in out.info["fallback"]
+
+
+def test_act_batch_gives_each_episode_its_own_decision(checkpoint, scene):
+    """One network pass for three episodes equals three passes of one (to float rounding)."""
+    observation, context = scene
+    contexts = [EpisodeContext(SCENARIO, context.route, 0.1, seed) for seed in (5, 6, 7)]
+    alone, lanes = [], []
+    for ctx in contexts:
+        policy = HydraNeXtPolicy(PAPER, checkpoint)
+        policy.reset(ctx)
+        alone.append((policy.act(observation, ctx), policy.last))
+        lane = HydraNeXtPolicy(PAPER, checkpoint)
+        lane.reset(ctx)
+        lanes.append(lane)
+    together = HydraNeXtPolicy.act_batch(lanes, [observation] * 3, contexts)
+    for (out, last), batched, lane in zip(alone, together, lanes, strict=True):
+        np.testing.assert_allclose(last.proposals, lane.last.proposals, atol=1e-5)
+        np.testing.assert_allclose(out.control.as_array(), batched.control.as_array(), atol=1e-5)
+    # the seeds drive the proposals episode by episode, in a batch as alone
+    assert not np.allclose(lanes[0].last.proposals, lanes[1].last.proposals)
