@@ -35,9 +35,31 @@ DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "hydr
 """The shipped checkpoint."""
 
 
+_SHIPPED: dict[str, Path] = {}
+"""Checkpoint directories received by content (a Ray worker), by the path the driver named."""
+
+
 def checkpoint_path(path: str | os.PathLike | None = None) -> Path:
-    """Return ``path`` as a ``Path``, or the shipped checkpoint when it is ``None``."""
-    return DEFAULT_CHECKPOINT if path is None else Path(path)
+    """Return where the checkpoint named ``path`` is (the shipped one when ``path`` is None).
+
+    A checkpoint this process received by content (:func:`use_shipped`) is found under the
+    name the sender gave it; any other path is returned as it is.
+    """
+    name = str(DEFAULT_CHECKPOINT if path is None else path)
+    return _SHIPPED.get(name, Path(name))
+
+
+def use_shipped(name: str, directory: str | os.PathLike) -> None:
+    """Make :func:`checkpoint_path` resolve ``name`` to ``directory`` in this process.
+
+    Parameters
+    ----------
+    name : str
+        The path the sender knows the checkpoint by.
+    directory : path
+        Where its content was written here.
+    """
+    _SHIPPED[str(name)] = Path(directory)
 
 
 def save_checkpoint(directory: str | os.PathLike, state: dict[str, torch.Tensor], config: dict):

@@ -16,7 +16,6 @@ import json
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 
 from learned.checkpoint import CONFIG_NAME, checkpoint_path
 from planner.branches import ControlDecoderPolicy, DiffusionRandomPolicy, TrajectoryPIDPolicy
@@ -303,7 +302,7 @@ def make_policy(name: str, checkpoint: Checkpoint = None) -> Policy:
     """
     base, settings = parse_policy_name(name)
     checkpoint = _checkpoint_of(settings, checkpoint)
-    if "ckpt" in settings and not (Path(checkpoint) / CONFIG_NAME).is_file():
+    if "ckpt" in settings and not (checkpoint_path(checkpoint) / CONFIG_NAME).is_file():
         raise ValueError(
             f"{name}: no checkpoint in {checkpoint!r}; create it with `hydranext train --data "
             f"data/train --out {checkpoint}` (with --ctrl-hz / --dp-hz for the frequency study, "

@@ -5,6 +5,7 @@ import json
 import pytest
 
 import hydranext.evaluate
+import hydranext.jobs
 from hydranext.cli import main
 from sim.seeds import EVAL_SEEDS
 
@@ -18,7 +19,7 @@ def no_episodes(monkeypatch):
     def must_not_run(*args, **kwargs):
         raise AssertionError("run_episode called for invalid arguments")
 
-    monkeypatch.setattr(hydranext.evaluate, "run_episode", must_not_run)
+    monkeypatch.setattr(hydranext.jobs, "run_episode", must_not_run)
 
 
 @pytest.mark.parametrize(

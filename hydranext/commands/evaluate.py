@@ -53,6 +53,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     ev.add_argument("--executor", choices=["local", "ray"], default="local")
     ev.add_argument(
+        "--ray-address",
+        default=None,
+        metavar="auto|HOST:PORT",
+        help="with --executor ray: a running Ray cluster (default: $RAY_ADDRESS, else a local "
+        "instance with --workers CPUs); checkpoints and tuning travel by content",
+    )
+    ev.add_argument(
         "--no-cache",
         action="store_true",
         help="recompute every episode (cached ones are reused only when the code, policy, "
@@ -146,6 +153,7 @@ def run(args: argparse.Namespace) -> int:
         "checkpoint": checkpoint,
         "use_cache": not args.no_cache,
         "batch": args.batch,
+        "ray_address": args.ray_address,
         "reference": args.reference,
     }
     if fault_settings != [None]:

@@ -14,7 +14,10 @@ import numpy as np
 import pytest
 
 import hydranext.evaluate
-from hydranext.evaluate import RECORD_KEYS, RayExecutor, build_jobs, evaluate, format_table
+import hydranext.jobs
+from hydranext.evaluate import build_jobs, evaluate, format_table
+from hydranext.executors import RayExecutor
+from hydranext.jobs import RECORD_KEYS
 from sim.metrics import ABILITY_GROUPS, EpisodeMetrics
 from sim.seeds import EVAL_SEEDS
 
@@ -108,7 +111,7 @@ def test_batched_path_gives_the_same_outputs(baseline, tmp_path):
 
 
 def test_batched_chunks_keep_one_policy_each():
-    from hydranext.evaluate import chunks_for
+    from hydranext.jobs import chunks_for
 
     jobs = build_jobs(POLICIES, SCENARIOS, [EVAL_SEEDS[0], EVAL_SEEDS[1], EVAL_SEEDS[2]], None)
     units = chunks_for(jobs, 2)
@@ -174,13 +177,13 @@ def resumable(baseline, tmp_path) -> Path:
 
 
 def _counting_runs(monkeypatch) -> list:
-    real, calls = hydranext.evaluate.run_episode, []
+    real, calls = hydranext.jobs.run_episode, []
 
     def counting(policy, scenario_id, seed, **kwargs):
         calls.append((policy.name, scenario_id, seed))
         return real(policy, scenario_id, seed, **kwargs)
 
-    monkeypatch.setattr(hydranext.evaluate, "run_episode", counting)
+    monkeypatch.setattr(hydranext.jobs, "run_episode", counting)
     return calls
 
 
@@ -204,26 +207,26 @@ def test_no_cache_recomputes_and_the_report_counts_the_cache(resumable, monkeypa
 
 
 def test_code_version_follows_every_source_file(tmp_path):
-    for package in hydranext.evaluate.EPISODE_PACKAGES:
+    for package in hydranext.jobs.EPISODE_PACKAGES:
         shutil.copytree(
-            hydranext.evaluate.PROJECT_ROOT / package,
+            hydranext.jobs.PROJECT_ROOT / package,
             tmp_path / package,
             ignore=shutil.ignore_patterns("__pycache__"),
         )
-    before = hydranext.evaluate.code_version(tmp_path)
-    assert before == hydranext.evaluate.code_version(hydranext.evaluate.PROJECT_ROOT)
+    before = hydranext.jobs.code_version(tmp_path)
+    assert before == hydranext.jobs.code_version(hydranext.jobs.PROJECT_ROOT)
     scenario = tmp_path / "sim" / "scenarios" / "overtaking.py"
     scenario.write_text(scenario.read_text() + "\n# an edit\n")
-    hydranext.evaluate.code_version.cache_clear()
-    assert hydranext.evaluate.code_version(tmp_path) != before
-    hydranext.evaluate.code_version.cache_clear()
+    hydranext.jobs.code_version.cache_clear()
+    assert hydranext.jobs.code_version(tmp_path) != before
+    hydranext.jobs.code_version.cache_clear()
 
 
 def test_resume_reuses_the_episode_cache(baseline, resumable, monkeypatch):
     def must_not_run(*args, **kwargs):
         raise AssertionError("run_episode called although every episode is cached")
 
-    monkeypatch.setattr(hydranext.evaluate, "run_episode", must_not_run)
+    monkeypatch.setattr(hydranext.jobs, "run_episode", must_not_run)
     mtimes = {p: p.stat().st_mtime_ns for p in _cache_files(resumable)}
     assert len(mtimes) == N_EPISODES
     _run(resumable, workers=1)
@@ -252,13 +255,13 @@ def test_resume_reuses_the_episode_cache(baseline, resumable, monkeypatch):
 def test_corrupted_cache_is_recomputed(baseline, resumable, monkeypatch, corruption):
     victim = resumable / "episodes" / "idm" / f"hydranext_brake-lead-v0__{SEEDS[0]}.json"
     victim.write_text(corruption(victim.read_text()))
-    real, calls = hydranext.evaluate.run_episode, []
+    real, calls = hydranext.jobs.run_episode, []
 
     def counting(policy, scenario_id, seed, **kwargs):
         calls.append((policy.name, scenario_id, seed))
         return real(policy, scenario_id, seed, **kwargs)
 
-    monkeypatch.setattr(hydranext.evaluate, "run_episode", counting)
+    monkeypatch.setattr(hydranext.jobs, "run_episode", counting)
     _run(resumable, workers=1)
     assert calls == [("idm", "hydranext/brake-lead-v0", SEEDS[0])]
     assert_same_outputs(baseline, resumable)
@@ -365,7 +368,7 @@ def test_invalid_arguments_fail_before_running(kwargs, match, tmp_path, monkeypa
     def must_not_run(*args, **kw):
         raise AssertionError("run_episode called for an invalid evaluation")
 
-    monkeypatch.setattr(hydranext.evaluate, "run_episode", must_not_run)
+    monkeypatch.setattr(hydranext.jobs, "run_episode", must_not_run)
     args = {
         "policies": ["idm"],
         "scenarios": SCENARIOS[:1],
@@ -390,7 +393,7 @@ def test_scenario_namespace_is_optional_and_shares_the_cache(resumable, monkeypa
     def must_not_run(*args, **kwargs):
         raise AssertionError("run_episode called although the episode is cached")
 
-    monkeypatch.setattr(hydranext.evaluate, "run_episode", must_not_run)
+    monkeypatch.setattr(hydranext.jobs, "run_episode", must_not_run)
     results = evaluate(["idm"], ["brake-lead-v0"], SEEDS, None, str(resumable), show_progress=False)
     assert results["config"]["scenarios"] == ["hydranext/brake-lead-v0"]
     (episode,) = json.loads((resumable / "episodes.json").read_text())
@@ -398,7 +401,7 @@ def test_scenario_namespace_is_optional_and_shares_the_cache(resumable, monkeypa
 
 
 def test_cache_of_another_policy_version_is_recomputed(tmp_path):
-    from hydranext.evaluate import Job, load_cached_record
+    from hydranext.jobs import Job, load_cached_record
 
     record = {key: 0 for key in RECORD_KEYS}
     record.update(policy="ctrl", scenario_id="s", seed=1, policy_version="abc", code_version="")

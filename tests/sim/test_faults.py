@@ -16,11 +16,13 @@ import numpy as np
 import pytest
 
 import hydranext.evaluate
+import hydranext.jobs
 import sim.runner
 import sim.scenarios
 from dynamics import ActuationMap, Control, KinematicBicycle, VehicleParams
 from hydranext.cli import main
-from hydranext.evaluate import Job, evaluate, load_cached_record
+from hydranext.evaluate import evaluate
+from hydranext.jobs import Job, load_cached_record
 from planner.registry import make_policy
 from sim.faults import FaultConfig, FaultInjector, parse_fault_settings
 from sim.policy import Policy, PolicyOutput
@@ -312,7 +314,7 @@ def test_same_seed_same_faulted_episode(short_episodes):
 
 
 def test_fault_setting_is_part_of_the_cache_key(tmp_path):
-    from hydranext.evaluate import RECORD_KEYS
+    from hydranext.jobs import RECORD_KEYS
 
     noise = FaultConfig.from_name("noise")
     assert Job("idm", "s", 1).key == "s__1"
@@ -390,7 +392,7 @@ def test_cli_bad_faults_exit_2(args, named, tmp_path, capsys, monkeypatch):
     def must_not_run(*a, **k):
         raise AssertionError("run_episode called for invalid arguments")
 
-    monkeypatch.setattr(hydranext.evaluate, "run_episode", must_not_run)
+    monkeypatch.setattr(hydranext.jobs, "run_episode", must_not_run)
     out = tmp_path / "out"
     assert main(["eval", "--policy", "idm", "--out", str(out), *args]) == 2
     assert named in capsys.readouterr().err
