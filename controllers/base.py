@@ -326,6 +326,23 @@ class Tracker(ABC):
         tup = self.actuation.to_control_tuple(output.accel, output.wheel_angle, speed)
         return Control(int(tup[0]), float(tup[1]), float(tup[2]))
 
+    def set_applied_input(self, accel: float, wheel_angle: float) -> None:
+        """Tell the tracker which input was actually applied last step.
+
+        A tracker that integrates its own output (the LQR's wheel angle, the MPC's previous
+        input) assumes its command was executed; when something else chose the input (an
+        ensemble, a safety layer), call this so that its state follows what the vehicle did.
+        The default keeps no such state.
+
+        Raises
+        ------
+        ValueError
+            If the input is not two finite numbers.
+        """
+        applied = np.array([accel, wheel_angle], dtype=float)
+        if applied.shape != (2,) or not np.isfinite(applied).all():
+            raise ValueError(f"applied input must be two finite numbers, got {applied}")
+
     def stop_command(self, state: np.ndarray) -> tuple[float, float]:
         """Return a controlled-stop command: firm braking, wheels straight."""
         accel = -min(self.actuation.brake_decel, max(state[3], 0.0) / self.dt)

@@ -452,6 +452,16 @@ class _SplitLQRBase(Tracker):
             )
         self._wheel_angle = wheel_angle
 
+    def set_applied_input(self, accel: float, wheel_angle: float) -> None:
+        """Continue from the wheel angle that was applied (clipped to the limit).
+
+        The tracker integrates its own wheel angle; when the car was steered by something else
+        (an ensemble's mean), its next rate must start from what the vehicle did.
+        """
+        super().set_applied_input(accel, wheel_angle)
+        limit = self.params.max_wheel_angle
+        self._wheel_angle = min(max(float(wheel_angle), -limit), limit)
+
     # -------------------------------------------------------------- reference processing
     def _arc_length(self, reference: ReferenceTrajectory) -> np.ndarray:
         if reference is not self._cached_ref:

@@ -17,6 +17,7 @@ import torch
 
 from learned.dataset import observation_batch
 from learned.speed_labels import anchor_segment_speeds
+from planner.branches import LearnedPolicy
 from planner.registry import make_policy
 from sim.runner import run_episode
 
@@ -60,9 +61,9 @@ def head_trace(policy_name: str, scenario_id: str, seed: int) -> list[HeadStep]:
         If the policy has no learned model (the name is in the message).
     """
     policy = make_policy(policy_name)
-    model = getattr(policy, "model", None)
-    if model is None:
+    if not isinstance(policy, LearnedPolicy):
         raise ValueError(f"policy {policy_name!r} has no learned model to trace")
+    model = policy.model
     decoder = model.pi_traj
     speeds = anchor_segment_speeds(decoder.anchors.numpy().astype(float))  # (V, 6)
     steps: list[HeadStep] = []

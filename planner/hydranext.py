@@ -600,13 +600,16 @@ class HydraNeXtPolicy(ProposalSampling, LearnedPolicy):
                 record.refinement = result
                 record.control = result.control
                 info.update(result.to_info())
-                return self._finish(self._guarded(record, observation, speed, info), info)
+                record = self._guarded(record, observation, speed, info)
+                self._sync_tracker(record.control, speed)
+                return self._finish(record, info)
         if pid is not None:
             fallbacks.append(f"using {t_name}")
             record.control = pid
             record = self._guarded(record, observation, speed, info)
         else:
             fallbacks.append("safe brake")
+        self._sync_tracker(record.control, speed)
         return self._finish(record, info)
 
     def _guarded(
@@ -651,6 +654,14 @@ class HydraNeXtPolicy(ProposalSampling, LearnedPolicy):
             if self.pid.brakes(self.pid.desired_speed(traj), speed):  # as PID(T) reads T
                 return Control(1, 0.0, control.steer)
         return control
+
+    def _sync_tracker(self, control: Control, speed: float) -> None:
+        """Tell T's tracker the wheel angle the ensemble applied (its own state follows it)."""
+        if self._tracker is None or not np.isfinite(speed):
+            return
+        actuation, _ = default_models()
+        accel, wheel = actuation.to_physical(control.as_array(), speed)
+        self._tracker.set_applied_input(float(accel), float(wheel))
 
     def _finish(self, record: StepRecord, info: dict) -> PolicyOutput:
         if record.fallbacks:

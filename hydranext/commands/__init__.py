@@ -15,9 +15,22 @@ from hydranext.commands import (
     evaluate,
     figures,
     heads,
+    info,
     openloop,
     train,
 )
 
-COMMANDS = (bench, evaluate, collect, calibrate, train, heads, openloop, ablate, demo, figures)
+COMMANDS = (
+    bench,
+    evaluate,
+    collect,
+    calibrate,
+    train,
+    info,
+    heads,
+    openloop,
+    ablate,
+    demo,
+    figures,
+)
 """In the order ``hydranext --help`` lists them."""

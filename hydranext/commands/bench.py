@@ -49,11 +49,19 @@ def run(args: argparse.Namespace) -> int:
         from bench import trackers
 
         names = args.trackers.split(",") if args.trackers else None
+        unknown = [n for n in names or [] if n not in trackers.TRACKERS]
+        if unknown:
+            return user_error(
+                f"--trackers: unknown {unknown[0]!r}; choose from {', '.join(trackers.TRACKERS)}"
+            )
         trackers.main(args.json, names, args.repeats)
     elif args.target == "sim":
         from bench import sim
 
         policies = args.policies.split(",") if args.policies else ["idm", "expert"]
+        error = _bad_policy(policies)
+        if error:
+            return user_error(f"--policies: {error}")
         sim.main(args.json, policies, args.repeats)
     elif args.target == "planner":
         from bench import planner
@@ -62,9 +70,16 @@ def run(args: argparse.Namespace) -> int:
     elif args.target == "throughput":
         from bench import throughput
 
-        for flag, value in (("--batch", args.batch), ("--workers", args.workers)):
+        for flag, value in (
+            ("--batch", args.batch),
+            ("--workers", args.workers),
+            ("--episodes", args.episodes),
+        ):
             if value < 1:
                 return user_error(f"{flag} must be at least 1, got {value}")
+        error = _bad_policy([args.policy])
+        if error:
+            return user_error(f"--policy: {error}")
         throughput.main(args.json, args.policy, args.batch, args.workers, args.episodes)
     else:
         from bench import estimation
@@ -76,3 +91,15 @@ def run(args: argparse.Namespace) -> int:
             return user_error(f"--seeds: {exc}")
         estimation.main(args.json, seeds)
     return 0
+
+
+def _bad_policy(names: list[str]) -> str | None:
+    """Return why one of ``names`` is not a policy name, or None."""
+    from planner.registry import parse_policy_name
+
+    for name in names:
+        try:
+            parse_policy_name(name)
+        except ValueError as exc:
+            return str(exc)
+    return None

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from hydranext.commands.common import user_error
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the ``figures`` parser."""
@@ -17,5 +19,7 @@ def run(args: argparse.Namespace) -> int:
     """Draw the figures into ``--out``."""
     from bench import figures
 
+    if args.seed < 0:
+        return user_error(f"--seed must be a non-negative integer, got {args.seed}")
     figures.main(args.out, args.seed)
     return 0

@@ -418,3 +418,13 @@ def test_registered_names():
     assert registry.tracker_class("lqr") is LQRTracker
     assert registry.tracker_class("lqr-dlqr") is InfiniteHorizonLQRTracker
     assert LQRTracker.name == "lqr" and InfiniteHorizonLQRTracker.name == "lqr-dlqr"
+
+
+def test_applied_input_resyncs_the_integrated_wheel_angle():
+    tracker = LQRTracker()
+    tracker.set_applied_input(0.0, 0.1)
+    assert tracker.wheel_angle == 0.1
+    tracker.set_applied_input(0.0, 5.0)  # clipped to the wheel-angle limit
+    assert tracker.wheel_angle == tracker.params.max_wheel_angle
+    with pytest.raises(ValueError, match="finite"):
+        tracker.set_applied_input(0.0, float("nan"))

@@ -346,3 +346,20 @@ def test_act_batch_gives_each_episode_its_own_decision(checkpoint, scene):
         np.testing.assert_allclose(out.control.as_array(), batched.control.as_array(), atol=1e-5)
     # the seeds drive the proposals episode by episode, in a batch as alone
     assert not np.allclose(lanes[0].last.proposals, lanes[1].last.proposals)
+
+
+@pytest.mark.parametrize("tracker", ["lqr", "mpc-osqp"])
+def test_t_tracker_continues_from_the_applied_input(checkpoint, scene, tracker):
+    """T's tracker integrates its own output; the ensemble's applied control is fed back."""
+    from planner.refinement import default_models
+
+    observation, context = scene
+    policy = HydraNeXtPolicy(dataclasses.replace(PAPER, tracker=tracker), checkpoint)
+    policy.reset(context)
+    out = policy.act(observation, context)
+    speed = float(observation.ego_state[3])
+    accel, wheel = default_models()[0].to_physical(out.control.as_array(), speed)
+    if tracker == "lqr":
+        assert policy._tracker.wheel_angle == pytest.approx(wheel, abs=1e-12)
+    else:
+        np.testing.assert_allclose(policy._tracker._applied, [accel, wheel], atol=1e-12)
