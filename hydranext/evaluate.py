@@ -35,6 +35,7 @@ from sim.faults import FaultConfig, fault_label
 from sim.files import atomic_write_text
 from sim.metrics import ABILITY_GROUPS, EpisodeMetrics, aggregate
 from sim.scenarios import SCENARIOS
+from sim.sensor import SENSORS
 from sim.stats import paired_comparison
 
 
@@ -47,6 +48,7 @@ def build_jobs(
     faults: FaultConfig | None = None,
     checkpoint: str | None = None,
     use_cache: bool = True,
+    sensor: str = "full",
 ) -> list[Job]:
     """Return the jobs: every policy on every scenario with the first ``episodes`` seeds.
 
@@ -66,6 +68,8 @@ def build_jobs(
         The learned policies' checkpoint (the shipped one by default).
     use_cache : bool
         Reuse valid cached episodes.
+    sensor : {"full", "occluded"}
+        What the policies observe (:mod:`sim.sensor`).
 
     Returns
     -------
@@ -107,6 +111,7 @@ def build_jobs(
                         code=code,
                         use_cache=use_cache,
                         faults=faults,
+                        sensor=sensor,
                         checkpoint=checkpoint,
                     )
                 )
@@ -278,6 +283,7 @@ def evaluate(
     reference: str = DEFAULT_REFERENCE,
     batch: int = 1,
     ray_address: str | None = None,
+    sensor: str = "full",
 ) -> dict:
     """Run the evaluation and write its outputs; return the ``results.json`` content.
 
@@ -322,6 +328,9 @@ def evaluate(
         With ``executor="ray"``: a running cluster (``"auto"`` or ``"HOST:PORT"``;
         ``$RAY_ADDRESS`` otherwise), to which the checkpoints and the tuning file are shipped
         by content (:mod:`hydranext.shipping`).
+    sensor : {"full", "occluded"}
+        What the policies observe: every agent within range, or those in line of sight
+        (:mod:`sim.sensor`); recorded as ``config["sensor"]`` when occluded.
 
     Returns
     -------
@@ -349,8 +358,18 @@ def evaluate(
         raise TypeError(f"faults must be a FaultConfig or None, got {faults!r}")
     if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
         raise ValueError(f"batch must be a positive integer, got {batch!r}")
+    if sensor not in SENSORS:
+        raise ValueError(f"unknown sensor {sensor!r}; choose one of {', '.join(SENSORS)}")
     jobs = build_jobs(
-        policies, scenarios, seeds, episodes, videos, faults, checkpoint, use_cache=use_cache
+        policies,
+        scenarios,
+        seeds,
+        episodes,
+        videos,
+        faults,
+        checkpoint,
+        use_cache=use_cache,
+        sensor=sensor,
     )
     runner = make_executor(executor, workers, ray_address)
     bar = None
@@ -374,6 +393,8 @@ def evaluate(
         results["config"]["faults"] = faults.to_dict()
     if checkpoint is not None:
         results["config"]["checkpoint"] = str(checkpoint)
+    if sensor != "full":
+        results["config"]["sensor"] = sensor
     if out_dir is not None:
         out = Path(out_dir)
         hidden = ("planning_ms", "from_cache")
@@ -406,6 +427,7 @@ def evaluate_faults(
     reference: str = DEFAULT_REFERENCE,
     batch: int = 1,
     ray_address: str | None = None,
+    sensor: str = "full",
 ) -> dict:
     """Run :func:`evaluate` once per fault setting and summarise the driving scores.
 
@@ -416,7 +438,7 @@ def evaluate_faults(
     Parameters
     ----------
     policies, scenarios, seeds, episodes, workers, executor, videos, show_progress, checkpoint,
-    use_cache, reference, batch, ray_address
+    use_cache, reference, batch, ray_address, sensor
         As for :func:`evaluate`.
     out_dir : str or None
         The sweep directory; ``None`` writes nothing.
@@ -463,6 +485,7 @@ def evaluate_faults(
             reference=reference,
             batch=batch,
             ray_address=ray_address,
+            sensor=sensor,
         )
     first = next(iter(by_label.values()))
     names = list(first["policies"])

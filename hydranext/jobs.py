@@ -28,6 +28,7 @@ from planner.registry import make_policy
 from sim.faults import FaultConfig
 from sim.files import atomic_write, atomic_write_text
 from sim.metrics import EpisodeMetrics
+from sim.observation import ObservationConfig
 from sim.runner import EpisodeResult, run_batch, run_episode
 from sim.visual import write_video
 
@@ -55,6 +56,8 @@ class Job:
     faults: FaultConfig | None = None
     """Injected faults (:mod:`sim.faults`); part of the cache key, so that an episode cached
     under another fault setting is recomputed."""
+    sensor: str = "full"
+    """What the policy observes (:mod:`sim.sensor`); part of the cache key."""
     checkpoint: str | None = None
     """The checkpoint the learned policies load (the shipped one if None); its hashes are in
     ``version``, so the path itself is not part of the cache key."""
@@ -63,6 +66,8 @@ class Job:
     def key(self) -> str:
         """Return a file-name-safe identifier (with the fault setting, if any)."""
         key = f"{self.scenario_id.replace('/', '_')}__{self.seed}"
+        if self.sensor != "full":
+            key += f"__{self.sensor}"
         return key if self.faults is None else f"{key}__{self.faults.label}"
 
     @property
@@ -166,6 +171,8 @@ def load_cached_record(path: Path, job: Job) -> dict | None:
         return None
     if record.get("faults") != job.fault_record:
         return None
+    if record.get("sensor", "full") != job.sensor:
+        return None
     return record
 
 
@@ -233,22 +240,41 @@ def drive(jobs: list[Job], batch: int) -> Iterator[tuple[int, EpisodeResult]]:
     for k in alone:
         job = jobs[k]
         policy = make_policy(job.policy, job.checkpoint)
-        faults = {} if job.faults is None else {"faults": job.faults}
-        yield k, run_episode(policy, job.scenario_id, job.seed, render=job.video, **faults)
+        yield (
+            k,
+            run_episode(
+                policy,
+                job.scenario_id,
+                job.seed,
+                render=job.video,
+                faults=job.faults,
+                observation=_observation(job),
+            ),
+        )
     together = [k for k in range(len(jobs)) if k not in set(alone)]
     if not together:
         return
-    if len({(jobs[k].policy, jobs[k].checkpoint, jobs[k].faults) for k in together}) > 1:
-        raise ValueError("a batch needs jobs of one policy, checkpoint and fault setting")
+    if len({_batch_key(jobs[k]) for k in together}) > 1:
+        raise ValueError("a batch needs jobs of one policy, checkpoint, faults and sensor")
     first = jobs[together[0]]
     results = run_batch(
         [(jobs[k].scenario_id, jobs[k].seed) for k in together],
         lambda: make_policy(first.policy, first.checkpoint),
         batch,
         faults=first.faults,
+        observation=_observation(first),
     )
     for index, result in results:
         yield together[index], result
+
+
+def _observation(job: Job) -> ObservationConfig | None:
+    return None if job.sensor == "full" else ObservationConfig(sensor=job.sensor)
+
+
+def _batch_key(job: Job) -> tuple:
+    """Return what the episodes of one batch share."""
+    return job.policy, job.checkpoint, job.faults, job.sensor
 
 
 def cached_record(job: Job, out_dir: str | None) -> dict | None:
@@ -272,6 +298,8 @@ def record_of(job: Job, result: EpisodeResult) -> dict:
     record["code_version"] = job.code
     if job.faults is not None:
         record["faults"] = job.fault_record
+    if job.sensor != "full":
+        record["sensor"] = job.sensor
     return record
 
 
@@ -298,7 +326,7 @@ def chunks_for(jobs: list[Job], batch: int, workers: int = 1) -> list[list[int]]
         return [[k] for k in range(len(jobs))]
     groups: dict[tuple, list[int]] = {}
     for k, job in enumerate(jobs):
-        groups.setdefault((job.policy, job.checkpoint, job.faults), []).append(k)
+        groups.setdefault(_batch_key(job), []).append(k)
     units = []
     for members in groups.values():
         size = max(1, min(2 * batch, math.ceil(len(members) / workers)))

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dynamics.frames import world_to_ego
+from sim.sensor import SENSORS, visible_agents
 
 NAV_COMMANDS = ("left", "straight", "right")
 AGENT_FEATURES = ("x", "y", "cos_yaw", "sin_yaw", "vx", "vy", "length", "width", "is_static")
@@ -60,6 +61,12 @@ class ObservationConfig:
         Distance along the route of the target point [m].
     turn_threshold : float
         Route heading change [rad] within ``target_distance`` that makes the command a turn.
+    sensor : {"full", "occluded"}
+        Which agents are seen (:mod:`sim.sensor`): every one in range, or only those in line
+        of sight from the ego past the other vehicles' and solid objects' boxes.
+    min_visible : float
+        With the occluding sensor, the fraction of an agent's outline that must be in sight
+        for the agent to be seen (an unobstructed box shows about half of its outline).
     """
 
     num_agents: int = 16
@@ -73,6 +80,8 @@ class ObservationConfig:
     route_spacing: float = 5.0
     target_distance: float = 30.0
     turn_threshold: float = 0.35
+    sensor: str = "full"
+    min_visible: float = 0.15
 
     def __post_init__(self) -> None:
         for name in ("num_agents", "num_lanes", "lane_points", "route_points"):
@@ -90,6 +99,10 @@ class ObservationConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be finite and positive, got {value!r}")
+        if self.sensor not in SENSORS:
+            raise ValueError(f"sensor must be one of {SENSORS}, got {self.sensor!r}")
+        if not (isinstance(self.min_visible, int | float) and 0.0 < self.min_visible <= 1.0):
+            raise ValueError(f"min_visible must lie in (0, 1], got {self.min_visible!r}")
         if not 0 <= self.lane_behind_points < self.lane_points:
             raise ValueError(
                 f"lane_behind_points must lie in [0, lane_points), got {self.lane_behind_points}"
@@ -298,6 +311,12 @@ class ObservationBuilder:
             raw[i, 5] = v.WIDTH
         raw[:, 6] = 0.0
         raw[len(others) - len(road.objects) :, 6] = 1.0
+        seen_by_sensor = None
+        if cfg.sensor == "occluded":  # line of sight in the true scene, before any noise
+            boxes = np.column_stack([raw[:, 0:3], raw[:, 4:6]])
+            solid = np.array([bool(getattr(o, "solid", True)) for o in others])
+            origin = np.asarray(ego.position, dtype=float)
+            seen_by_sensor = visible_agents(origin, boxes, solid, cfg.min_visible)
         if agent_sensor is not None:
             seen = np.asarray(agent_sensor(raw[:, :4].copy(), others), dtype=float)
             if seen.shape != (n, 4):
@@ -305,6 +324,8 @@ class ObservationBuilder:
             raw[:, :4] = seen
         rel = world_to_ego(raw[:, :2], pose)
         dist2 = (rel * rel).sum(axis=1)
+        if seen_by_sensor is not None:
+            dist2 = np.where(seen_by_sensor, dist2, np.inf)
         order = np.argsort(dist2, kind="stable")[:k]
         order = order[dist2[order] <= cfg.agent_radius**2]
         m = order.size

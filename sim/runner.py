@@ -13,7 +13,7 @@ from dynamics import ActuationMap, Control, VehicleParams
 from sim.faults import FaultConfig, FaultInjector
 from sim.infractions import InfractionMonitor, traffic_speed
 from sim.metrics import EpisodeMetrics, EpisodeTrace, Infraction, score_episode
-from sim.observation import ObservationBuilder
+from sim.observation import ObservationBuilder, ObservationConfig
 from sim.policy import EpisodeContext, Policy, PolicyOutput
 from sim.scenarios import make_env
 
@@ -41,7 +41,7 @@ class Episode:
     ----------
     policy : Policy
         The driver of this episode; it is reset here, with the episode's context.
-    scenario_id, seed, simulation_frequency, render, actuation, faults
+    scenario_id, seed, simulation_frequency, render, actuation, faults, observation
         As for :func:`run_episode`.
 
     Attributes
@@ -62,13 +62,17 @@ class Episode:
         render: bool = False,
         actuation: ActuationMap | None = None,
         faults: FaultConfig | None = None,
+        observation: ObservationConfig | None = None,
     ) -> None:
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
         if faults is not None and not isinstance(faults, FaultConfig):
             raise TypeError(f"faults must be a FaultConfig or None, got {faults!r}")
+        if observation is not None and not isinstance(observation, ObservationConfig):
+            raise TypeError(f"observation must be an ObservationConfig, got {observation!r}")
         self.policy, self.scenario_id, self.seed = policy, scenario_id, int(seed)
         self.render = render
+        self.observation_config = observation
         self.env = make_env(
             scenario_id,
             render_mode="rgb_array" if render else None,
@@ -90,7 +94,7 @@ class Episode:
         self.spec = core.scenario_spec
         self.route = route = core.route
         self.context = EpisodeContext(self.scenario_id, route, DT, self.seed, env=core)
-        self.builder = ObservationBuilder()
+        self.builder = ObservationBuilder(self.observation_config)
         self.monitor = InfractionMonitor(self.spec, DT)
         self.policy.reset(self.context)
         self.injector = (
@@ -208,6 +212,7 @@ def run_episode(
     render: bool = False,
     actuation: ActuationMap | None = None,
     faults: FaultConfig | None = None,
+    observation: ObservationConfig | None = None,
 ) -> EpisodeResult:
     """Drive one episode of ``scenario_id`` from ``seed`` with ``policy``.
 
@@ -229,6 +234,9 @@ def run_episode(
         Sensor noise, dropped observations, actuation delay and the EKF between the simulator
         and the policy (:mod:`sim.faults`); ``None`` runs without any. What was injected is
         recorded in the trace events.
+    observation : ObservationConfig, optional
+        What the policy observes (the default token sizes and the full sensor otherwise; the
+        occluding sensor: ``ObservationConfig(sensor="occluded")``, :mod:`sim.sensor`).
 
     Returns
     -------
@@ -242,6 +250,7 @@ def run_episode(
         render=render,
         actuation=actuation,
         faults=faults,
+        observation=observation,
     )
     try:
         while not episode.done:
@@ -262,6 +271,7 @@ def run_batch(
     simulation_frequency: int = 10,
     actuation: ActuationMap | None = None,
     faults: FaultConfig | None = None,
+    observation: ObservationConfig | None = None,
 ) -> Iterator[tuple[int, EpisodeResult]]:
     """Drive ``episodes`` in lock-step, ``batch`` at a time, and yield each as it ends.
 
@@ -280,7 +290,7 @@ def run_batch(
         Returns a fresh policy instance for one episode.
     batch : int
         Episodes stepped together (at least 1; 1 is the single path).
-    simulation_frequency, actuation, faults
+    simulation_frequency, actuation, faults, observation
         As for :func:`run_episode`, for every episode.
 
     Yields
@@ -303,6 +313,7 @@ def run_batch(
                     simulation_frequency=simulation_frequency,
                     actuation=actuation,
                     faults=faults,
+                    observation=observation,
                 )
                 active.append((index, episode))
             observations = [episode.observe() for _, episode in active]

@@ -13,6 +13,7 @@ from hydranext.studies import (
     FULL_TABLE_EXTRA,
 )
 from sim.seeds import SPLITS
+from sim.sensor import SENSORS
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -99,6 +100,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="settings with noise: the policy sees the EKF estimate (on), the raw measurement "
         "(off), or both runs (default: %(default)s)",
     )
+    ev.add_argument(
+        "--sensor",
+        choices=SENSORS,
+        default="full",
+        help="what the policies observe: every agent within 80 m (full), or only those in line "
+        "of sight past the other vehicles (occluded) (default: %(default)s)",
+    )
     ev.set_defaults(func=run)
 
 
@@ -154,6 +162,7 @@ def run(args: argparse.Namespace) -> int:
         "use_cache": not args.no_cache,
         "batch": args.batch,
         "ray_address": args.ray_address,
+        "sensor": args.sensor,
         "reference": args.reference,
     }
     if fault_settings != [None]:

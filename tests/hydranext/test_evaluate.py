@@ -410,3 +410,17 @@ def test_cache_of_another_policy_version_is_recomputed(tmp_path):
     assert load_cached_record(path, Job("ctrl", "s", 1, version="abc")) is not None
     assert load_cached_record(path, Job("ctrl", "s", 1, version="def")) is None
     assert load_cached_record(path, Job("ctrl", "s", 1, version="abc", code="edited")) is None
+
+
+def test_sensor_is_part_of_the_cache_key_and_the_config(tmp_path):
+    from hydranext.jobs import Job, load_cached_record
+
+    assert Job("idm", "s", 1, sensor="occluded").key == "s__1__occluded"
+    record = {key: 0 for key in RECORD_KEYS}
+    record.update(policy="idm", scenario_id="s", seed=1, policy_version="", code_version="")
+    path = tmp_path / "r.json"
+    path.write_text(json.dumps(record))
+    assert load_cached_record(path, Job("idm", "s", 1)) is not None
+    assert load_cached_record(path, Job("idm", "s", 1, sensor="occluded")) is None
+    with pytest.raises(ValueError, match="unknown sensor 'lidar'"):
+        evaluate(["idm"], SCENARIOS, SEEDS, None, None, sensor="lidar", show_progress=False)
