@@ -54,6 +54,7 @@ from learned.model import HydraModel
 from learned.pi_dp import SAMPLERS, decode_actions
 from learned.schema import TRAJ_DT, TRAJ_STEPS
 from planner.branches import SAFE_CONTROL, LearnedPolicy
+from planner.comfort import ComfortConfig, ComfortStage
 from planner.guard import GuardConfig, guard_control
 from planner.refinement import (
     POLICY_HZ,
@@ -233,6 +234,10 @@ class HydraNeXtConfig:
         The collision guard on the final control (:mod:`planner.guard`, an extension: brake
         when holding the control for a second hits an agent extrapolated at its observed
         velocity and braking would not); ``None`` switches it off.
+    comfort : ComfortConfig or None
+        A comfort stage after the guard (:mod:`planner.comfort`, an extension, off by
+        default): the final control's acceleration through ruckig's jerk limits and its wheel
+        angle rate-limited; the guard's emergency brake passes unfiltered.
     """
 
     refinement: RefinementConfig = field(default_factory=RefinementConfig)
@@ -242,6 +247,7 @@ class HydraNeXtConfig:
     tracker: str = "lqr"
     t_brake: str = "tracker"
     guard: GuardConfig | None = field(default_factory=GuardConfig)
+    comfort: ComfortConfig | None = None
 
     def __post_init__(self) -> None:
         for name, kind in (("refinement", RefinementConfig), ("sampling", SamplerConfig)):
@@ -249,6 +255,8 @@ class HydraNeXtConfig:
                 raise ValueError(f"{name} must be a {kind.__name__}, got {getattr(self, name)!r}")
         if self.guard is not None and not isinstance(self.guard, GuardConfig):
             raise ValueError(f"guard must be a GuardConfig or None, got {self.guard!r}")
+        if self.comfort is not None and not isinstance(self.comfort, ComfortConfig):
+            raise ValueError(f"comfort must be a ComfortConfig or None, got {self.comfort!r}")
         if self.proposal_source not in PROPOSAL_SOURCES:
             raise ValueError(
                 f"proposal_source must be one of {PROPOSAL_SOURCES}, got {self.proposal_source!r}"
@@ -408,6 +416,7 @@ class HydraNeXtPolicy(ProposalSampling, LearnedPolicy):
         self._setup_sampler(config.sampling)
         self.pid = PIDTracker()
         self._tracker = None if config.tracker == "pid" else make_tracker(config.tracker)
+        self._comfort = None if config.comfort is None else ComfortStage(config.comfort)
         self.last: StepRecord | None = None
 
     def reset(self, context: EpisodeContext) -> None:
@@ -415,6 +424,8 @@ class HydraNeXtPolicy(ProposalSampling, LearnedPolicy):
         self.pid.reset()
         if self._tracker is not None:
             self._tracker.reset()
+        if self._comfort is not None:
+            self._comfort.reset()
         self._seed(context.seed)
         self.last = None
 
@@ -601,16 +612,14 @@ class HydraNeXtPolicy(ProposalSampling, LearnedPolicy):
                 record.control = result.control
                 info.update(result.to_info())
                 record = self._guarded(record, observation, speed, info)
-                self._sync_tracker(record.control, speed)
-                return self._finish(record, info)
+                return self._output(record, speed, info)
         if pid is not None:
             fallbacks.append(f"using {t_name}")
             record.control = pid
             record = self._guarded(record, observation, speed, info)
         else:
             fallbacks.append("safe brake")
-        self._sync_tracker(record.control, speed)
-        return self._finish(record, info)
+        return self._output(record, speed, info)
 
     def _guarded(
         self, record: StepRecord, observation: Observation, speed: float, info: dict
@@ -655,18 +664,32 @@ class HydraNeXtPolicy(ProposalSampling, LearnedPolicy):
                 return Control(1, 0.0, control.steer)
         return control
 
-    def _sync_tracker(self, control: Control, speed: float) -> None:
-        """Tell T's tracker the wheel angle the ensemble applied (its own state follows it)."""
-        if self._tracker is None or not np.isfinite(speed):
-            return
-        actuation, _ = default_models()
-        accel, wheel = actuation.to_physical(control.as_array(), speed)
-        self._tracker.set_applied_input(float(accel), float(wheel))
+    def _output(self, record: StepRecord, speed: float, info: dict) -> PolicyOutput:
+        """Apply the comfort stage (if on), tell T's tracker what is applied, and finish.
 
-    def _finish(self, record: StepRecord, info: dict) -> PolicyOutput:
+        T's tracker integrates its own output; the car is steered by the ensemble's (and the
+        comfort stage's) input, so the tracker's state is set to that.
+        """
+        if not np.isfinite(speed):
+            return self._finish(record, info)
+        actuation, _ = default_models()
+        accel, wheel = actuation.to_physical(record.control.as_array(), speed)
+        physical = None
+        if self._comfort is not None:
+            accel, wheel = self._comfort.apply(accel, wheel, speed, emergency="guard" in info)
+            physical = (float(accel), float(wheel))
+        if self._tracker is not None:
+            self._tracker.set_applied_input(float(accel), float(wheel))
+        return self._finish(record, info, physical)
+
+    def _finish(
+        self, record: StepRecord, info: dict, physical: tuple[float, float] | None = None
+    ) -> PolicyOutput:
         if record.fallbacks:
             info["fallback"] = "; ".join(record.fallbacks)
         self.last = record
+        if physical is not None:
+            return PolicyOutput(accel=physical[0], wheel_angle=physical[1], info=info)
         return PolicyOutput(record.control, info=info)
 
 

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 from learned.checkpoint import CONFIG_NAME, checkpoint_path
 from planner.branches import ControlDecoderPolicy, DiffusionRandomPolicy, TrajectoryPIDPolicy
+from planner.comfort import ComfortConfig
 from planner.expert import ExpertPolicy
 from planner.guard import GuardConfig
 from planner.hydranext import (
@@ -108,6 +109,12 @@ def _field(name: str) -> Callable[[HydraNeXtConfig, object], HydraNeXtConfig]:
     return apply
 
 
+def _smooth(value: str) -> ComfortConfig | None:
+    if value not in ("ruckig", "off"):
+        raise ValueError("must be ruckig or off")
+    return ComfortConfig() if value == "ruckig" else None
+
+
 def _guard(config: HydraNeXtConfig, on: object) -> HydraNeXtConfig:
     guard = (config.guard or GuardConfig()) if on else None
     return dataclasses.replace(config, guard=guard)
@@ -149,6 +156,9 @@ VARIANT_KEYS: dict[str, VariantKey] = {
     ),
     "tbrake": VariantKey(str, _field("t_brake"), "T's brake vote: tracker or tcp"),
     "guard": VariantKey(_on_off, _guard, "the collision guard: on or off"),
+    "smooth": VariantKey(
+        _smooth, _field("comfort"), "comfort stage on the final control: ruckig or off"
+    ),
     "ckpt": VariantKey(_checkpoint_dir, None, "checkpoint directory (no commas)"),
 }
 """Settings a ``hydranext@key=value,...`` variant may change (the ablations). ``tau`` and

@@ -363,3 +363,18 @@ def test_t_tracker_continues_from_the_applied_input(checkpoint, scene, tracker):
         assert policy._tracker.wheel_angle == pytest.approx(wheel, abs=1e-12)
     else:
         np.testing.assert_allclose(policy._tracker._applied, [accel, wheel], atol=1e-12)
+
+
+def test_comfort_stage_drives_physical_commands_within_the_jerk_bound(checkpoint, short_episodes):
+    from planner.comfort import ComfortConfig
+
+    config = dataclasses.replace(PAPER, comfort=ComfortConfig())
+    result = run_episode(HydraNeXtPolicy(config, checkpoint), SCENARIO, 100_000)
+    plain = run_episode(HydraNeXtPolicy(PAPER, checkpoint), SCENARIO, 100_000)
+    speeds = result.trace.states[:, 3]
+    accel = np.diff(speeds) / 0.1  # what the simulator did with the held command
+    assert np.isfinite(result.trace.controls).all()
+    jerk = np.abs(np.diff(accel[:-1])) / 0.1
+    rough = np.abs(np.diff(np.diff(plain.trace.states[:, 3]) / 0.1)[:-1]) / 0.1
+    assert jerk.max() <= ComfortConfig().max_jerk + 0.5
+    assert jerk.max() <= rough.max()
