@@ -14,8 +14,9 @@ DEFAULT_BATCH = 1
 DEFAULT_REFERENCE = "traj+pid"
 """The policy the paired tables compare with (Hydra-MDP's way of driving)."""
 
-FULL_TABLE_EXTRA = ("hydranext@tracker=pid,guard=off",)
-"""Rows of ``eval --full`` beyond the named policies: the paper's PID(T) candidate, no guard."""
+FULL_TABLE_EXTRA = ("hydranext@tracker=pid,guard=off", "hydranext@paper")
+"""Rows of ``eval --full`` beyond the named policies: the paper's candidate set (PID(T), no
+guard), and the paper's inference settings (:data:`planner.registry.PRESETS`)."""
 
 DEMO_POLICIES = ("expert", "traj+pid", "ctrl", "dp-rand", "hydranext")
 """What ``hydranext demo`` drives: the expert, each learned branch alone, the full planner."""

@@ -52,6 +52,7 @@ from dynamics.frames import ego_to_world
 from learned.dataset import collate, observation_batch
 from learned.model import HydraModel
 from learned.pi_dp import SAMPLERS, decode_actions
+from learned.pi_traj import ScoreWeights
 from learned.schema import TRAJ_DT, TRAJ_STEPS
 from planner.branches import SAFE_CONTROL, LearnedPolicy
 from planner.comfort import ComfortConfig, ComfortStage
@@ -234,6 +235,9 @@ class HydraNeXtConfig:
         The collision guard on the final control (:mod:`planner.guard`, an extension: brake
         when holding the control for a second hits an agent extrapolated at its observed
         velocity and braking would not); ``None`` switches it off.
+    score_weights : ScoreWeights or None
+        pi_traj's inference-score weights; the checkpoint's calibrated ones when ``None``
+        (``ScoreWeights()`` are the public release's: 0.5 on imitation, 0.1 on each metric).
     comfort : ComfortConfig or None
         A comfort stage after the guard (:mod:`planner.comfort`, an extension, off by
         default): the final control's acceleration through ruckig's jerk limits and its wheel
@@ -247,6 +251,7 @@ class HydraNeXtConfig:
     tracker: str = "lqr"
     t_brake: str = "tracker"
     guard: GuardConfig | None = field(default_factory=GuardConfig)
+    score_weights: ScoreWeights | None = None
     comfort: ComfortConfig | None = None
 
     def __post_init__(self) -> None:
@@ -255,6 +260,10 @@ class HydraNeXtConfig:
                 raise ValueError(f"{name} must be a {kind.__name__}, got {getattr(self, name)!r}")
         if self.guard is not None and not isinstance(self.guard, GuardConfig):
             raise ValueError(f"guard must be a GuardConfig or None, got {self.guard!r}")
+        if self.score_weights is not None and not isinstance(self.score_weights, ScoreWeights):
+            raise ValueError(
+                f"score_weights must be ScoreWeights or None, got {self.score_weights!r}"
+            )
         if self.comfort is not None and not isinstance(self.comfort, ComfortConfig):
             raise ValueError(f"comfort must be a ComfortConfig or None, got {self.comfort!r}")
         if self.proposal_source not in PROPOSAL_SOURCES:
@@ -529,7 +538,8 @@ class HydraNeXtPolicy(ProposalSampling, LearnedPolicy):
 
     def _trajectories(self, scene) -> tuple[np.ndarray, np.ndarray]:
         """pi_traj's selected anchors ``(B,)`` and their ego-frame waypoints ``(B, 6, 2)``."""
-        index, traj = self.model.pi_traj.select(self.model.pi_traj(*scene))
+        decoder = self.model.pi_traj
+        index, traj = decoder.select(decoder(*scene), self.config.score_weights)
         return index.numpy(), traj.numpy().astype(float)
 
     def _control_batch(self, scene) -> np.ndarray:

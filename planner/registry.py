@@ -18,6 +18,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from learned.checkpoint import CONFIG_NAME, checkpoint_path
+from learned.pi_traj import ScoreWeights
 from planner.branches import ControlDecoderPolicy, DiffusionRandomPolicy, TrajectoryPIDPolicy
 from planner.comfort import ComfortConfig
 from planner.expert import ExpertPolicy
@@ -115,6 +116,12 @@ def _smooth(value: str) -> ComfortConfig | None:
     return ComfortConfig() if value == "ruckig" else None
 
 
+def _score(value: str) -> ScoreWeights | None:
+    if value not in ("release", "checkpoint"):
+        raise ValueError("must be release or checkpoint")
+    return ScoreWeights() if value == "release" else None
+
+
 def _guard(config: HydraNeXtConfig, on: object) -> HydraNeXtConfig:
     guard = (config.guard or GuardConfig()) if on else None
     return dataclasses.replace(config, guard=guard)
@@ -156,6 +163,9 @@ VARIANT_KEYS: dict[str, VariantKey] = {
     ),
     "tbrake": VariantKey(str, _field("t_brake"), "T's brake vote: tracker or tcp"),
     "guard": VariantKey(_on_off, _guard, "the collision guard: on or off"),
+    "score": VariantKey(
+        _score, _field("score_weights"), "pi_traj's score weights: release or checkpoint"
+    ),
     "smooth": VariantKey(
         _smooth, _field("comfort"), "comfort stage on the final control: ruckig or off"
     ),
@@ -165,6 +175,16 @@ VARIANT_KEYS: dict[str, VariantKey] = {
 ``brake`` default to the tuning file (:mod:`planner.tuning`), ``ckpt`` to the run's checkpoint
 (the shipped one unless ``--checkpoint`` names another), the others to the shipped
 :class:`~planner.hydranext.HydraNeXtConfig` and the checkpoint."""
+
+
+PRESETS: dict[str, str] = {
+    "paper": "tracker=pid,guard=off,sampler=ddpm,steps=100,brake=0.6,score=release",
+}
+"""Named groups of variant settings: ``hydranext@paper`` is the paper's planner as far as its
+inference settings go (PID(T), no guard, DDPM with 100 steps, the release's brake threshold and
+score weights, tau 2, trajectory matching). The checkpoint's training settings (anchors, heads,
+ego status, losses) are the checkpoint's: ``hydranext@paper,ckpt=checkpoints/paper`` pairs the
+preset with a checkpoint trained the paper's way. Settings given after a preset override it."""
 
 
 def _apply(config: HydraNeXtConfig, settings: dict) -> HydraNeXtConfig:
@@ -197,16 +217,26 @@ def parse_policy_name(name: str) -> tuple[str, dict]:
     if base != "hydranext":
         raise ValueError(f"only hydranext takes @variant settings, got {name!r}")
     settings: dict = {}
-    for item in spec.split(","):
+    items = [item.strip() for item in spec.split(",")]
+    presets = [item for item in items if item in PRESETS]
+    if presets and items[: len(presets)] != presets:
+        raise ValueError(f"a preset must come before the settings in {name!r}")
+    for preset in presets:
+        for item in PRESETS[preset].split(","):
+            key, _, value = item.partition("=")
+            settings[key] = VARIANT_KEYS[key].parse(value)
+    explicit: set[str] = set()
+    for item in items[len(presets) :]:
         key, sep, value = item.partition("=")
         key = key.strip()
         if not sep or key not in VARIANT_KEYS:
             raise ValueError(
                 f"bad variant setting {item!r} in {name!r}; use key=value with key in "
-                f"{', '.join(VARIANT_KEYS)}"
+                f"{', '.join(VARIANT_KEYS)}, or a preset first ({', '.join(PRESETS)})"
             )
-        if key in settings:
+        if key in explicit:
             raise ValueError(f"variant setting {key!r} given twice in {name!r}")
+        explicit.add(key)
         try:
             settings[key] = VARIANT_KEYS[key].parse(value.strip())
             _apply(HydraNeXtConfig(), {key: settings[key]})

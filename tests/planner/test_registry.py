@@ -114,3 +114,19 @@ def test_policy_lists_keep_variant_settings_together():
     assert split_policy_list("tau=1,idm") == ["tau=1", "idm"]
     for name in names:
         parse_policy_name(name)
+
+
+def test_the_paper_preset_is_the_papers_inference_settings():
+    from learned.pi_traj import ScoreWeights
+
+    policy = make_policy("hydranext@paper")
+    config = policy.config
+    assert (config.tracker, config.guard, config.brake_threshold) == ("pid", None, 0.6)
+    assert config.score_weights == ScoreWeights()  # the release's 0.5 / 0.1
+    assert (policy.dp_config.sampler, policy.dp_config.inference_steps) == ("ddpm", 100)
+    assert policy.refinement.tau == 2 and policy.refinement.matching == "trajectory"
+    # settings after the preset override it; a preset after a setting is refused
+    assert make_policy("hydranext@paper,tracker=lqr").config.tracker == "lqr"
+    with pytest.raises(ValueError, match="preset must come before"):
+        parse_policy_name("hydranext@tau=1,paper")
+    assert policy_version("hydranext@paper") != policy_version("hydranext@tracker=pid,guard=off")
