@@ -35,6 +35,9 @@ from sim.faults import FaultConfig, fault_label
 from sim.files import atomic_write_text
 from sim.metrics import ABILITY_GROUPS, EpisodeMetrics, aggregate
 from sim.scenarios import SCENARIOS
+from sim.scenarios.base import validate_frequencies
+from sim.scenarios.stock import check_config_keys, config_for
+from sim.scenarios.stock_ids import check_supported, is_stock
 from sim.sensor import SENSORS
 from sim.stats import paired_comparison
 
@@ -49,6 +52,7 @@ def build_jobs(
     checkpoint: str | None = None,
     use_cache: bool = True,
     sensor: str = "full",
+    env_config: dict | None = None,
 ) -> list[Job]:
     """Return the jobs: every policy on every scenario with the first ``episodes`` seeds.
 
@@ -70,6 +74,8 @@ def build_jobs(
         Reuse valid cached episodes.
     sensor : {"full", "occluded"}
         What the policies observe (:mod:`sim.sensor`).
+    env_config : dict, optional
+        Config keys applied to every stock (highway-env) environment of the run.
 
     Returns
     -------
@@ -112,6 +118,7 @@ def build_jobs(
                         use_cache=use_cache,
                         faults=faults,
                         sensor=sensor,
+                        env_config=_env_pairs(scenario, env_config),
                         checkpoint=checkpoint,
                     )
                 )
@@ -121,6 +128,14 @@ def build_jobs(
 def _metrics_from_record(record: dict) -> EpisodeMetrics:
     fields = EpisodeMetrics.__dataclass_fields__
     return EpisodeMetrics(**{k: record[k] for k in fields})
+
+
+def _env_pairs(scenario: str, env_config: dict | None) -> tuple[tuple[str, str], ...]:
+    """Return the run's environment keys ``scenario`` has, as sorted ``(key, JSON)`` pairs."""
+    if not env_config or not is_stock(scenario):
+        return ()
+    mine = config_for(scenario, env_config)
+    return tuple(sorted((k, json.dumps(v, sort_keys=True)) for k, v in mine.items()))
 
 
 def summarise(records: list[dict]) -> dict:
@@ -284,6 +299,7 @@ def evaluate(
     batch: int = 1,
     ray_address: str | None = None,
     sensor: str = "full",
+    env_config: dict | None = None,
 ) -> dict:
     """Run the evaluation and write its outputs; return the ``results.json`` content.
 
@@ -331,6 +347,10 @@ def evaluate(
     sensor : {"full", "occluded"}
         What the policies observe: every agent within range, or those in line of sight
         (:mod:`sim.sensor`); recorded as ``config["sensor"]`` when occluded.
+    env_config : dict, optional
+        Config keys applied to every stock environment (``highway-v0``, ...) of the run
+        (``lanes_count``, ``vehicles_density``, ``duration``, ...); checked against each
+        one's keys before any episode runs, recorded as ``config["env_config"]``.
 
     Returns
     -------
@@ -350,10 +370,18 @@ def evaluate(
     for scenario in scenarios:
         if scenario not in SCENARIOS and f"hydranext/{scenario}" in SCENARIOS:
             scenario = f"hydranext/{scenario}"
-        if scenario not in SCENARIOS:
+        if scenario not in SCENARIOS and not is_stock(scenario):
             raise ValueError(f"unknown scenario {scenario!r}; valid ids: {', '.join(SCENARIOS)}")
+        if is_stock(scenario):
+            check_supported(scenario)
         canonical.append(scenario)
     scenarios = canonical
+    stock = [s for s in scenarios if is_stock(s)]
+    if env_config and not stock:
+        raise ValueError("--env-config applies to stock environments; the run has none")
+    if env_config:
+        check_config_keys(stock, env_config)
+        validate_frequencies(env_config.get("simulation_frequency", 10), 10)
     if faults is not None and not isinstance(faults, FaultConfig):
         raise TypeError(f"faults must be a FaultConfig or None, got {faults!r}")
     if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
@@ -370,6 +398,7 @@ def evaluate(
         checkpoint,
         use_cache=use_cache,
         sensor=sensor,
+        env_config=env_config,
     )
     runner = make_executor(executor, workers, ray_address)
     bar = None
@@ -395,6 +424,8 @@ def evaluate(
         results["config"]["checkpoint"] = str(checkpoint)
     if sensor != "full":
         results["config"]["sensor"] = sensor
+    if env_config:
+        results["config"]["env_config"] = env_config
     if out_dir is not None:
         out = Path(out_dir)
         hidden = ("planning_ms", "from_cache")
@@ -428,6 +459,7 @@ def evaluate_faults(
     batch: int = 1,
     ray_address: str | None = None,
     sensor: str = "full",
+    env_config: dict | None = None,
 ) -> dict:
     """Run :func:`evaluate` once per fault setting and summarise the driving scores.
 
@@ -438,7 +470,7 @@ def evaluate_faults(
     Parameters
     ----------
     policies, scenarios, seeds, episodes, workers, executor, videos, show_progress, checkpoint,
-    use_cache, reference, batch, ray_address, sensor
+    use_cache, reference, batch, ray_address, sensor, env_config
         As for :func:`evaluate`.
     out_dir : str or None
         The sweep directory; ``None`` writes nothing.
@@ -486,6 +518,7 @@ def evaluate_faults(
             batch=batch,
             ray_address=ray_address,
             sensor=sensor,
+            env_config=env_config,
         )
     first = next(iter(by_label.values()))
     names = list(first["policies"])

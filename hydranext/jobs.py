@@ -58,6 +58,9 @@ class Job:
     under another fault setting is recomputed."""
     sensor: str = "full"
     """What the policy observes (:mod:`sim.sensor`); part of the cache key."""
+    env_config: tuple[tuple[str, str], ...] = ()
+    """Environment config keys of a stock environment, as ``(key, JSON value)`` pairs (sorted);
+    part of the cache key."""
     checkpoint: str | None = None
     """The checkpoint the learned policies load (the shipped one if None); its hashes are in
     ``version``, so the path itself is not part of the cache key."""
@@ -68,7 +71,14 @@ class Job:
         key = f"{self.scenario_id.replace('/', '_')}__{self.seed}"
         if self.sensor != "full":
             key += f"__{self.sensor}"
+        if self.env_config:
+            text = json.dumps(self.env_config)
+            key += f"__env-{hashlib.sha256(text.encode()).hexdigest()[:10]}"
         return key if self.faults is None else f"{key}__{self.faults.label}"
+
+    def env_config_dict(self) -> dict:
+        """Return the environment config keys as a dict (values decoded)."""
+        return {key: json.loads(value) for key, value in self.env_config}
 
     @property
     def fault_record(self) -> dict | None:
@@ -173,6 +183,8 @@ def load_cached_record(path: Path, job: Job) -> dict | None:
         return None
     if record.get("sensor", "full") != job.sensor:
         return None
+    if record.get("env_config", {}) != job.env_config_dict():
+        return None
     return record
 
 
@@ -249,6 +261,7 @@ def drive(jobs: list[Job], batch: int) -> Iterator[tuple[int, EpisodeResult]]:
                 render=job.video,
                 faults=job.faults,
                 observation=_observation(job),
+                env_config=job.env_config_dict() or None,
             ),
         )
     together = [k for k in range(len(jobs)) if k not in set(alone)]
@@ -263,6 +276,7 @@ def drive(jobs: list[Job], batch: int) -> Iterator[tuple[int, EpisodeResult]]:
         batch,
         faults=first.faults,
         observation=_observation(first),
+        env_config=first.env_config_dict() or None,
     )
     for index, result in results:
         yield together[index], result
@@ -274,7 +288,7 @@ def _observation(job: Job) -> ObservationConfig | None:
 
 def _batch_key(job: Job) -> tuple:
     """Return what the episodes of one batch share."""
-    return job.policy, job.checkpoint, job.faults, job.sensor
+    return job.policy, job.checkpoint, job.faults, job.sensor, job.env_config
 
 
 def cached_record(job: Job, out_dir: str | None) -> dict | None:
@@ -300,6 +314,8 @@ def record_of(job: Job, result: EpisodeResult) -> dict:
         record["faults"] = job.fault_record
     if job.sensor != "full":
         record["sensor"] = job.sensor
+    if job.env_config:
+        record["env_config"] = job.env_config_dict()
     return record
 
 

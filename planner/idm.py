@@ -262,9 +262,15 @@ class IDMEgoPolicy:
                 continue
             if np.linalg.norm(other.position - ego.position) > self.yield_radius:
                 continue
-            if RegulatedRoad.is_conflict_possible(shadow, other):
-                if RegulatedRoad.respect_priorities(shadow, other) is shadow:
-                    return True
+            try:
+                conflict = RegulatedRoad.is_conflict_possible(shadow, other)
+            except IndexError:
+                # highway-env predicts a route lane with no id on the road's lane of the
+                # vehicle's *current* id, which a one-lane exit does not have (stock
+                # roundabout traffic on the outer ring): that vehicle cannot be predicted
+                conflict = False
+            if conflict and RegulatedRoad.respect_priorities(shadow, other) is shadow:
+                return True
         return False
 
     def act(self, env: gym.Env) -> np.ndarray:

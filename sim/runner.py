@@ -41,7 +41,7 @@ class Episode:
     ----------
     policy : Policy
         The driver of this episode; it is reset here, with the episode's context.
-    scenario_id, seed, simulation_frequency, render, actuation, faults, observation
+    scenario_id, seed, simulation_frequency, render, actuation, faults, observation, env_config
         As for :func:`run_episode`.
 
     Attributes
@@ -63,6 +63,7 @@ class Episode:
         actuation: ActuationMap | None = None,
         faults: FaultConfig | None = None,
         observation: ObservationConfig | None = None,
+        env_config: dict | None = None,
     ) -> None:
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
@@ -73,10 +74,12 @@ class Episode:
         self.policy, self.scenario_id, self.seed = policy, scenario_id, int(seed)
         self.render = render
         self.observation_config = observation
+        overrides = dict(env_config or {})
         self.env = make_env(
             scenario_id,
             render_mode="rgb_array" if render else None,
-            simulation_frequency=simulation_frequency,
+            simulation_frequency=overrides.pop("simulation_frequency", simulation_frequency),
+            **overrides,
         )
         self.amap = (
             actuation if actuation is not None else ActuationMap(VehicleParams.highway_env())
@@ -213,6 +216,7 @@ def run_episode(
     actuation: ActuationMap | None = None,
     faults: FaultConfig | None = None,
     observation: ObservationConfig | None = None,
+    env_config: dict | None = None,
 ) -> EpisodeResult:
     """Drive one episode of ``scenario_id`` from ``seed`` with ``policy``.
 
@@ -237,6 +241,9 @@ def run_episode(
     observation : ObservationConfig, optional
         What the policy observes (the default token sizes and the full sensor otherwise; the
         occluding sensor: ``ObservationConfig(sensor="occluded")``, :mod:`sim.sensor`).
+    env_config : dict, optional
+        Environment config keys (``lanes_count``, ``vehicles_density``, ...; see
+        :func:`sim.scenarios.make_env`).
 
     Returns
     -------
@@ -251,6 +258,7 @@ def run_episode(
         actuation=actuation,
         faults=faults,
         observation=observation,
+        env_config=env_config,
     )
     try:
         while not episode.done:
@@ -272,6 +280,7 @@ def run_batch(
     actuation: ActuationMap | None = None,
     faults: FaultConfig | None = None,
     observation: ObservationConfig | None = None,
+    env_config: dict | None = None,
 ) -> Iterator[tuple[int, EpisodeResult]]:
     """Drive ``episodes`` in lock-step, ``batch`` at a time, and yield each as it ends.
 
@@ -290,7 +299,7 @@ def run_batch(
         Returns a fresh policy instance for one episode.
     batch : int
         Episodes stepped together (at least 1; 1 is the single path).
-    simulation_frequency, actuation, faults, observation
+    simulation_frequency, actuation, faults, observation, env_config
         As for :func:`run_episode`, for every episode.
 
     Yields
@@ -314,6 +323,7 @@ def run_batch(
                     actuation=actuation,
                     faults=faults,
                     observation=observation,
+                    env_config=env_config,
                 )
                 active.append((index, episode))
             observations = [episode.observe() for _, episode in active]

@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from hydranext.commands.common import pin_threads, user_error
+from hydranext.envconfig import parse_env_config
 from hydranext.studies import (
     DEFAULT_BATCH,
     DEFAULT_COMPARISON,
@@ -107,6 +108,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="what the policies observe: every agent within 80 m (full), or only those in line "
         "of sight past the other vehicles (occluded) (default: %(default)s)",
     )
+    ev.add_argument(
+        "--env-config",
+        default=None,
+        metavar="KEY=VALUE[,KEY=VALUE]",
+        help="config keys of every stock environment of the run, values as JSON "
+        "(e.g. lanes_count=4,vehicles_density=2); recorded in results.json",
+    )
     ev.set_defaults(func=run)
 
 
@@ -153,6 +161,10 @@ def run(args: argparse.Namespace) -> int:
         fault_settings = parse_fault_settings(args.faults, args.ekf)
     except ValueError as exc:
         return user_error(f"--faults/--ekf: {exc}")
+    try:
+        env_config = parse_env_config(args.env_config)
+    except ValueError as exc:
+        return user_error(str(exc))
     checkpoint = str(Path(args.checkpoint).resolve()) if args.checkpoint else None
     common = {
         "workers": args.workers,
@@ -163,6 +175,7 @@ def run(args: argparse.Namespace) -> int:
         "batch": args.batch,
         "ray_address": args.ray_address,
         "sensor": args.sensor,
+        "env_config": env_config,
         "reference": args.reference,
     }
     if fault_settings != [None]:

@@ -31,6 +31,8 @@ from gymnasium.envs.registration import registry as gym_registry
 
 from sim.scenarios.registry import GROUPS, SCENARIO_IDS, SCENARIOS, resolve_scenarios
 from sim.scenarios.spec import GROUP_NAMES, ScenarioSpec, SpeedLimitZone
+from sim.scenarios.stock import make_stock_env
+from sim.scenarios.stock_ids import is_stock
 
 __all__ = [
     "GROUPS",
@@ -64,6 +66,8 @@ def make_env(
     ----------
     scenario_id : str
         A registered id (see :data:`SCENARIOS`); the ``"hydranext/"`` prefix may be omitted.
+        A highway-env id (``"highway-v0"``) builds the stock environment for the harness
+        (:func:`sim.scenarios.stock.make_stock_env`).
     render_mode : {None, "rgb_array", "human"}
         Passed to the environment.
     simulation_frequency : int
@@ -86,6 +90,13 @@ def make_env(
     """
     if scenario_id not in SCENARIOS and f"hydranext/{scenario_id}" in SCENARIOS:
         scenario_id = f"hydranext/{scenario_id}"
+    if scenario_id not in SCENARIOS and is_stock(scenario_id):
+        return make_stock_env(
+            scenario_id,
+            render_mode=render_mode,
+            simulation_frequency=simulation_frequency,
+            **config_overrides,
+        )
     if scenario_id not in SCENARIOS:
         raise ValueError(f"unknown scenario {scenario_id!r}; valid ids: {', '.join(SCENARIOS)}")
     register_scenarios()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from sim.scenarios.spec import GROUP_NAMES, ScenarioSpec, SpeedLimitZone
+from sim.scenarios.stock_ids import STOCK_DEFAULT, check_supported, is_stock
 
 _SPEED_ZONE = SpeedLimitZone(200.0, 320.0, 15.0)
 
@@ -111,7 +112,9 @@ def resolve_scenarios(selector: str) -> list[str]:
     ----------
     selector : str
         ``"all"``, a group name, a scenario id (with or without the ``"hydranext/"``
-        namespace), or a comma-separated list of those.
+        namespace), a registered highway-env id (``"highway-v0"``: the stock environment,
+        :mod:`sim.scenarios.stock`), ``"stock"`` (highway-v0, merge-v0, roundabout-v0,
+        intersection-v1), or a comma-separated list of those.
 
     Returns
     -------
@@ -135,6 +138,11 @@ def resolve_scenarios(selector: str) -> list[str]:
             found = [item]
         elif f"hydranext/{item}" in SCENARIOS:
             found = [f"hydranext/{item}"]
+        elif item == "stock":
+            found = list(STOCK_DEFAULT)
+        elif is_stock(item):
+            check_supported(item)  # names an environment the harness cannot drive, and why
+            found = [item]
         else:
             raise ValueError(f"unknown scenario or group {item!r}; valid names: {_valid_names()}")
         ids.extend(found)
@@ -142,4 +150,4 @@ def resolve_scenarios(selector: str) -> list[str]:
 
 
 def _valid_names() -> str:
-    return ", ".join(["all", *GROUPS, *SCENARIOS])
+    return ", ".join(["all", *GROUPS, *SCENARIOS, "stock", "or a highway-env id"])

@@ -50,7 +50,9 @@ class ScenarioSpec:
     description : str
         One sentence on the event the ego must handle.
     time_limit_s : float
-        Episode time limit [s]; reaching it truncates the episode (``"timeout"``).
+        Episode time limit [s]; reaching it truncates the episode (``"timeout"``). The
+        project's scenarios keep it within 10..25 s (one event each); a stock environment has
+        its own.
     entry_point : str
         ``"module:Class"`` of the environment.
     speed_limit_zones : tuple of SpeedLimitZone
@@ -71,7 +73,9 @@ class ScenarioSpec:
     def __post_init__(self) -> None:
         if self.group not in GROUP_NAMES:
             raise ValueError(f"group must be one of {GROUP_NAMES}, got {self.group!r}")
-        if not 10.0 <= self.time_limit_s <= 25.0:
+        if self.id.startswith("hydranext/") and not 10.0 <= self.time_limit_s <= 25.0:
             raise ValueError(f"time_limit_s must lie in [10, 25] s, got {self.time_limit_s}")
+        if not self.time_limit_s > 0:
+            raise ValueError(f"time_limit_s must be positive, got {self.time_limit_s}")
         if ":" not in self.entry_point:
             raise ValueError(f"entry_point must be 'module:Class', got {self.entry_point!r}")

@@ -1,0 +1,109 @@
+"""highway-env's own environments in the harness: routes, frequencies, defects, every family."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from hydranext.envconfig import parse_env_config
+from planner.registry import make_policy
+from sim.runner import run_episode
+from sim.scenarios import make_env, resolve_scenarios
+from sim.scenarios.stock_ids import UNSUPPORTED, family, stock_ids
+from sim.scenarios.vehicles import EgoVehicle
+
+
+def _core(env_id: str, **config):
+    env = make_env(env_id, **config)
+    env.reset(seed=3)
+    return env, env.unwrapped
+
+
+def test_highway_route_is_a_corridor_ahead_of_the_ego():
+    env, core = _core("highway-v0")
+    route = core.route
+    assert route.corridor and route.lane_indices[0] == tuple(core.ego.lane_index)
+    assert route.length >= 1.2 * 25.0 * 40.0  # the road the ego can drive in 40 s
+    assert isinstance(core.ego, EgoVehicle) and core.ego.target_speed > 0  # MOBIL sees it
+    assert core.scenario_spec.time_limit_s == 40.0 and core.scenario_spec.group == "overtaking"
+    env.close()
+
+
+def test_merge_route_follows_the_main_road_and_ends_with_the_environment():
+    env, core = _core("merge-v0")
+    route = core.route
+    assert route.arrive_when_ended and not route.corridor
+    assert [index[:2] for index in route.lane_indices[:3]] == [("a", "b"), ("b", "c"), ("c", "d")]
+    env.close()
+
+
+@pytest.mark.parametrize(
+    "env_id, destinations",
+    [
+        ("roundabout-v0", {"nxs"}),
+        ("intersection-v1", {"o1", "o2", "o3"}),
+    ],
+)
+def test_junction_routes_lead_to_the_planned_destination(env_id, destinations):
+    env, core = _core(env_id)
+    route = core.route
+    assert core.ego.planned_destination in destinations
+    assert route.lane_indices[0] == tuple(core.ego.lane_index)
+    assert route.lane_indices[-1][1] == core.ego.planned_destination
+    assert 0 < route.goal_s <= route.length and not getattr(route, "corridor", False)
+    env.close()
+
+
+def test_frequencies_are_checked_by_name():
+    with pytest.raises(ValueError, match=r"simulation_frequency \(15 Hz\).*policy_frequency \(10"):
+        make_env("highway-v0", simulation_frequency=15)
+
+
+def test_unsupported_environments_say_why():
+    for env_id in ("parking-v0", "lane-keeping-v0", "intersection-multi-agent-v0"):
+        with pytest.raises(ValueError, match=f"{env_id} is not supported: .+"):
+            resolve_scenarios(env_id)
+    assert set(UNSUPPORTED) >= {"parking", "lane-keeping"}
+
+
+def test_stock_rewards_that_test_the_action_work_with_a_continuous_one():
+    env, core = _core("roundabout-v0")  # stock: ``action in [0, 2]`` raises for an array
+    _, reward, *_ = env.step(np.zeros(2, dtype=np.float32))
+    assert np.isfinite(reward)
+    env.close()
+
+
+def test_traffic_never_drives_backwards():
+    env, core = _core("highway-fast-v0")
+    other = next(v for v in core.road.vehicles if v is not core.ego)
+    other.speed = -3.0
+    env.step(np.zeros(2, dtype=np.float32))
+    assert min(v.speed for v in core.road.vehicles if v is not core.ego) >= 0.0
+    env.close()
+
+
+SUPPORTED = [e for e in stock_ids() if family(e) not in UNSUPPORTED]
+
+
+@pytest.mark.parametrize("env_id", SUPPORTED)
+def test_every_supported_stock_environment_runs_an_episode(env_id):
+    torch.set_num_threads(1)
+    result = run_episode(make_policy("idm"), env_id, 0, env_config={"time_limit_s": 1.5})
+    assert result.trace.controls.shape[0] >= 1
+    assert result.metrics.termination in ("arrived", "timeout", "crashed", "ended")
+
+
+def test_env_config_values_are_json_and_bad_ones_are_named():
+    assert parse_env_config('lanes_count=4,vehicles_density=2.5,observation={"type": "TTC"}') == {
+        "lanes_count": 4,
+        "vehicles_density": 2.5,
+        "observation": {"type": "TTC"},
+    }
+    assert parse_env_config(None) == {} and parse_env_config(" ") == {}
+    with pytest.raises(ValueError, match="'lanes_count' is not JSON"):
+        parse_env_config("lanes_count=four")
+    with pytest.raises(ValueError, match="'lanes' is not KEY=VALUE"):
+        parse_env_config("lanes")
+    with pytest.raises(ValueError, match="given twice"):
+        parse_env_config("duration=5,duration=6")
