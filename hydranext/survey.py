@@ -1,8 +1,11 @@
-"""Survey the scenario suite with the baseline policies: outcomes per scenario and env speed.
+"""Surveys of the scenario suite: the traffic on its own, and the baseline policies' outcomes.
 
-Run ``python -m hydranext.survey --scenarios all --seeds 100000-100009`` to print, per scenario,
-how often the IDM ego and the constant-speed follower arrive, crash or time out, and the env's
-steps per second with a zero action.
+- ``hydranext survey traffic --scenarios give_way,traffic_signs --seeds A-B [--json PATH]``
+  (:func:`traffic_survey`) parks the ego at its start and counts the episodes in which two
+  other vehicles collide: an episode the traffic ruins on its own says nothing about a planner.
+- ``hydranext survey outcomes`` (:func:`survey`) prints, per scenario, how often the IDM ego and
+  the constant-speed follower arrive, crash or time out, and the env's steps per second with a
+  zero action.
 """
 
 from __future__ import annotations
@@ -76,8 +79,76 @@ def survey(scenario_ids: list[str], seeds: list[int], policy_names: list[str]) -
         )
 
 
+def parked_episode(scenario_id: str, seed: int) -> dict:
+    """Run one episode with the ego parked at its start; report the traffic's own collisions.
+
+    The ego is stopped at reset and held with a zero action (it cannot roll). A collision
+    between two other vehicles counts; one with the parked ego is reported apart.
+
+    Returns
+    -------
+    dict
+        ``traffic_collision`` (bool), ``ego_hit`` (bool), ``time`` of the first traffic
+        collision [s] (None without), ``steps``.
+    """
+    env = make_env(scenario_id)
+    try:
+        env.reset(seed=seed)
+        core = env.unwrapped
+        ego = core.ego
+        ego.speed = 0.0
+        first, steps, done = None, 0, False
+        while not done:
+            _, _, terminated, truncated, _ = env.step(np.zeros(2))
+            steps += 1
+            crashed = [v for v in core.road.vehicles if v is not ego and v.crashed]
+            if first is None and len(crashed) >= 2 - int(ego.crashed) and not ego.crashed:
+                first = steps / core.config["policy_frequency"]
+            done = terminated or truncated
+        return {
+            "traffic_collision": first is not None,
+            "ego_hit": bool(ego.crashed),
+            "time": first,
+            "steps": steps,
+        }
+    finally:
+        env.close()
+
+
+def traffic_survey(scenario_ids: list[str], seeds: list[int]) -> dict:
+    """Count, per scenario, the episodes in which the traffic collides on its own.
+
+    Returns
+    -------
+    dict
+        ``{scenario_id: {"seeds": N, "traffic_collisions": K, "ego_hit": H, "collided_seeds":
+        [...]}}``.
+    """
+    out = {}
+    for scenario_id in scenario_ids:
+        runs = {seed: parked_episode(scenario_id, seed) for seed in seeds}
+        bad = [seed for seed, run in runs.items() if run["traffic_collision"]]
+        out[scenario_id] = {
+            "seeds": len(seeds),
+            "traffic_collisions": len(bad),
+            "ego_hit": sum(run["ego_hit"] for run in runs.values()),
+            "collided_seeds": bad,
+        }
+    return out
+
+
+def format_traffic(results: dict) -> str:
+    """Return the markdown table of :func:`traffic_survey`."""
+    lines = ["| scenario | seeds | traffic collisions | parked ego hit |", "|---|---|---|---|"]
+    for scenario_id, row in results.items():
+        lines.append(
+            f"| {scenario_id} | {row['seeds']} | {row['traffic_collisions']} | {row['ego_hit']} |"
+        )
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> None:
-    """Command-line entry point."""
+    """Command-line entry point of the outcome survey (``python -m hydranext.survey``)."""
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--scenarios", default="all", help="all, a group, ids (comma list)")
     first = EVAL_SEEDS.start

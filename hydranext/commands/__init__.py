@@ -17,6 +17,7 @@ from hydranext.commands import (
     heads,
     info,
     openloop,
+    survey,
     train,
 )
 
@@ -32,5 +33,6 @@ COMMANDS = (
     ablate,
     demo,
     figures,
+    survey,
 )
 """In the order ``hydranext --help`` lists them."""
