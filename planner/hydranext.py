@@ -238,6 +238,10 @@ class HydraNeXtConfig:
     score_weights : ScoreWeights or None
         pi_traj's inference-score weights; the checkpoint's calibrated ones when ``None``
         (``ScoreWeights()`` are the public release's: 0.5 on imitation, 0.1 on each metric).
+    sync_tracker : bool
+        Tell T's tracker the input that was applied each step (it integrates its own output,
+        while the car follows the ensemble); ``False`` lets its state drift, as before the
+        fix (for the comparison).
     comfort : ComfortConfig or None
         A comfort stage after the guard (:mod:`planner.comfort`, an extension, off by
         default): the final control's acceleration through ruckig's jerk limits and its wheel
@@ -252,6 +256,7 @@ class HydraNeXtConfig:
     t_brake: str = "tracker"
     guard: GuardConfig | None = field(default_factory=GuardConfig)
     score_weights: ScoreWeights | None = None
+    sync_tracker: bool = True
     comfort: ComfortConfig | None = None
 
     def __post_init__(self) -> None:
@@ -264,6 +269,8 @@ class HydraNeXtConfig:
             raise ValueError(
                 f"score_weights must be ScoreWeights or None, got {self.score_weights!r}"
             )
+        if not isinstance(self.sync_tracker, bool):
+            raise ValueError(f"sync_tracker must be a bool, got {self.sync_tracker!r}")
         if self.comfort is not None and not isinstance(self.comfort, ComfortConfig):
             raise ValueError(f"comfort must be a ComfortConfig or None, got {self.comfort!r}")
         if self.proposal_source not in PROPOSAL_SOURCES:
@@ -688,7 +695,7 @@ class HydraNeXtPolicy(ProposalSampling, LearnedPolicy):
         if self._comfort is not None:
             accel, wheel = self._comfort.apply(accel, wheel, speed, emergency="guard" in info)
             physical = (float(accel), float(wheel))
-        if self._tracker is not None:
+        if self._tracker is not None and self.config.sync_tracker:
             self._tracker.set_applied_input(float(accel), float(wheel))
         return self._finish(record, info, physical)
 

@@ -166,6 +166,9 @@ VARIANT_KEYS: dict[str, VariantKey] = {
     "score": VariantKey(
         _score, _field("score_weights"), "pi_traj's score weights: release or checkpoint"
     ),
+    "sync": VariantKey(
+        _on_off, _field("sync_tracker"), "feed the applied input back to T's tracker: on or off"
+    ),
     "smooth": VariantKey(
         _smooth, _field("comfort"), "comfort stage on the final control: ruckig or off"
     ),
