@@ -49,7 +49,8 @@ def _derivative(ops, state, accel, wheel_angle, params: VehicleParams):
     )
 
 
-def _check_dt(dt: float) -> float:
+def check_dt(dt: float) -> float:
+    """Return ``dt`` as a float if it is a finite positive number, else raise naming it."""
     if isinstance(dt, bool) or not isinstance(dt, (int, float, np.floating)):
         raise ValueError(f"dt must be a real number, got {dt!r}")
     if not (math.isfinite(dt) and dt > 0):
@@ -196,9 +197,55 @@ class KinematicBicycle:
         """
         if not validate:
             return self._step(namespace_for(state), state, accel, wheel_angle, dt, self.integrator)
-        dt = _check_dt(dt)
+        dt = check_dt(dt)
         ops, state, accel, wheel_angle = self._prepare(state, accel, wheel_angle)
         return self._step(ops, state, accel, wheel_angle, dt, self.integrator)
+
+    def euler_step_planar(
+        self,
+        position: np.ndarray,
+        yaw: np.ndarray,
+        v: np.ndarray,
+        accel: np.ndarray,
+        wheel_angle: np.ndarray,
+        dt: float,
+        saturate: bool = True,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One explicit-Euler step on a batch held as ``(x; y)``, ``yaw`` and ``v``, unchecked.
+
+        The arithmetic of :meth:`step` with ``integrator="euler"``, element by element, for
+        hot loops over small batches that validate their inputs themselves: no stacking of
+        full states, no checks.
+
+        Parameters
+        ----------
+        position : ndarray, shape (2, N)
+            Rows ``x`` and ``y``.
+        yaw, v, accel, wheel_angle : ndarray, shape (N,)
+            The rest of the state, and the inputs.
+        dt : float
+            Step length [s].
+        saturate : bool
+            Apply the speed rule (:class:`VehicleParams`); pass False only for speeds known to
+            lie within ``[min_speed, max_speed]``, where the rule changes nothing.
+
+        Returns
+        -------
+        tuple of ndarray
+            The next ``position``, ``yaw`` and ``v``.
+        """
+        p = self.params
+        beta = np.arctan(p.lr_ratio * np.tan(wheel_angle))
+        heading = yaw + beta
+        direction = np.empty_like(position)
+        np.cos(heading, out=direction[0])
+        np.sin(heading, out=direction[1])
+        v_dot = _saturated_accel(NUMPY, v, accel, p) if saturate else accel
+        return (
+            position + dt * (v * direction),
+            yaw + dt * (v * np.sin(beta) / p.rear_to_cg),
+            v + dt * v_dot,
+        )
 
     def rollout(self, state0: Any, controls: Any, dt: float) -> Any:
         """Integrate a control sequence from an initial state.
@@ -218,7 +265,7 @@ class KinematicBicycle:
         Same type as ``state0``, shape (..., T+1, 4): the initial state followed by the T
         integrated states.
         """
-        dt = _check_dt(dt)
+        dt = check_dt(dt)
         ops = namespace_for(state0)
         if ops is CASADI or isinstance(controls, (ca.SX, ca.MX, ca.DM)):
             return self._rollout_casadi(state0, controls, dt)
@@ -267,7 +314,7 @@ class KinematicBicycle:
 
     def casadi_step_function(self, dt: float, name: str = "bicycle_step") -> ca.Function:
         """Return a CasADi ``Function(x[4], u[2]) -> x_next[4]`` of one discrete step."""
-        dt = _check_dt(dt)
+        dt = check_dt(dt)
         x = ca.SX.sym("x", STATE_DIM)
         u = ca.SX.sym("u", INPUT_DIM)
         x_next = self._step(CASADI, x, u[0], u[1], dt, self.integrator)
@@ -342,7 +389,7 @@ class KinematicBicycle:
             ``dF/du`` with ``u = (acceleration, wheel_angle)``.
         """
         if validate:
-            dt = _check_dt(dt)
+            dt = check_dt(dt)
             _, state, accel, wheel_angle = self._prepare(
                 _as_float_array("state", state), accel, wheel_angle
             )

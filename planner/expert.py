@@ -27,9 +27,10 @@ import numpy as np
 from controllers.base import ReferenceTrajectory
 from controllers.registry import make_tracker
 from dynamics import KinematicBicycle, VehicleParams
+from dynamics.bicycle import check_dt
 from planner.forecast import AgentForecast, forecast_agents
 from planner.junction import GapAcceptance, JunctionConfig
-from planner.local_path import LocalPath
+from planner.local_path import LocalPath, RouteTables
 from sim.observation import LanePolylines, Observation
 from sim.policy import EpisodeContext, Policy, PolicyOutput
 
@@ -127,6 +128,28 @@ def _circles(positions: np.ndarray, headings: np.ndarray, length: np.ndarray) ->
     return positions[..., None, :] + offs[..., None] * direction[..., None, :]
 
 
+_PRUNE_MARGIN = 1e-3
+"""Slack of the collision check's agent pruning [m]; far above the rounding error."""
+
+
+def _comes_within(ego_xy: np.ndarray, agent_xy: np.ndarray, reach: np.ndarray) -> np.ndarray:
+    """Whether each agent (A, T, 2) comes within ``reach`` (A,) of a rollout (P, T, 2)."""
+    dx = ego_xy[None, :, :, 0] - agent_xy[:, None, :, 0]
+    dy = ego_xy[None, :, :, 1] - agent_xy[:, None, :, 1]
+    return (dx * dx + dy * dy).min(axis=(1, 2)) < reach * reach
+
+
+def _circle_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Smallest distance between the circle centres (..., 3, 2) of ``a`` and ``b``.
+
+    The same numbers as ``sqrt(((a - b) ** 2).sum(-1)).min()`` over the circle pairs (the
+    square root is monotonic and correctly rounded), without the (..., 3, 3, 2) difference.
+    """
+    dx = a[..., :, None, 0] - b[..., None, :, 0]
+    dy = a[..., :, None, 1] - b[..., None, :, 1]
+    return np.sqrt((dx * dx + dy * dy).min(axis=(-1, -2)))
+
+
 class ExpertPolicy(Policy):
     """The privileged PDM-Closed-style expert.
 
@@ -151,6 +174,7 @@ class ExpertPolicy(Policy):
         self._transition: tuple[float, float, float, float] | None = None
         self._lanes: LanePolylines | None = None
         self._network_id: int | None = None
+        self._tables: RouteTables | None = None
         self.junction = GapAcceptance(self.config.junction)
         self._feedforward = bool(getattr(self.tracker, "acceleration_feedforward", False))
         self._near_junction = False
@@ -168,6 +192,11 @@ class ExpertPolicy(Policy):
         self._line = None
 
     # ------------------------------------------------------------------ geometry
+    def _route_tables(self, route) -> RouteTables:
+        if self._tables is None or self._tables.route is not route:
+            self._tables = RouteTables(route)
+        return self._tables
+
     def _lane_cache(self, network) -> LanePolylines:
         if self._lanes is None or self._network_id != id(network):
             self._lanes = LanePolylines(network, 2.0)
@@ -178,19 +207,20 @@ class ExpertPolicy(Policy):
         """Whether each point (..., 2) lies on a lane or on the route's own corridor."""
         lanes = self._lanes
         flat = points.reshape(-1, 2)
-        centre = flat.mean(axis=0)
-        span = np.sqrt(((flat - centre) ** 2).sum(-1).max()) + 10.0
-        near = np.flatnonzero(((lanes.points - centre) ** 2).sum(-1) <= span**2)
-        if near.size:
-            d2 = ((flat[:, None, :] - lanes.points[near][None, :, :]) ** 2).sum(-1)
-            nearest = d2.argmin(axis=1)
-            dist = np.sqrt(d2[np.arange(flat.shape[0]), nearest])
-            on_lane = dist <= 0.5 * lanes.widths[near][nearest] + 0.9
-        else:
-            on_lane = np.zeros(flat.shape[0], dtype=bool)
         # the route's own centreline counts, e.g. where it bridges a gap between lanes
         rp = route.position_at(s_points.reshape(-1))
         on_route = np.hypot(*(flat - rp).T) <= 0.5 * route.width_at(s_points.reshape(-1)) + 0.5
+        on_lane = np.zeros(flat.shape[0], dtype=bool)
+        todo = np.flatnonzero(~on_route)  # only these need a lane
+        if todo.size:
+            centre = flat.mean(axis=0)
+            span = np.sqrt(((flat - centre) ** 2).sum(-1).max()) + 10.0
+            near = np.flatnonzero(((lanes.points - centre) ** 2).sum(-1) <= span**2)
+            if near.size:
+                d2 = ((flat[todo, None, :] - lanes.points[near][None, :, :]) ** 2).sum(-1)
+                nearest = d2.argmin(axis=1)
+                dist = np.sqrt(d2[np.arange(todo.size), nearest])
+                on_lane[todo] = dist <= 0.5 * lanes.widths[near][nearest] + 0.9
         return (on_lane | on_route).reshape(points.shape[:-1])
 
     def _lane_alongside(self, route, s0: float, offset: float) -> bool:
@@ -210,18 +240,19 @@ class ExpertPolicy(Policy):
         cfg = self.config
         env = context.env
         route = context.route
+        tables = self._route_tables(route)
         road = env.road
         ego = env.ego
         self._lane_cache(road.network)
         steps = round(cfg.horizon_s / cfg.dt)
         if self._s is None:
             self._s = float(route.project(state[:2])[0])
-        window = LocalPath(route, self._s - 60.0, self._s + 260.0)
+        window = LocalPath(tables, self._s - 60.0, self._s + 260.0)
         s0, d0 = window.project(state[:2])
         s0, d0 = float(s0), float(d0)
         self._s = s0
         v0 = max(float(state[3]), 0.0)
-        width = float(route.width_at(s0))
+        width = float(tables.width_at(s0))
 
         forecast = forecast_agents(road, ego, cfg.horizon_s, cfg.dt)
         # near a junction: give way (a stop line before it) unless going through is safe
@@ -235,7 +266,7 @@ class ExpertPolicy(Policy):
         # approaches have the kerb on one side and oncoming traffic on the other)
         adjacent = [width, -width]
         if near_junction:
-            adjacent = [d for d in adjacent if self._lane_alongside(route, s0, d)]
+            adjacent = [d for d in adjacent if self._lane_alongside(tables, s0, d)]
         targets = np.array(sorted({0.0, *adjacent, *cfg.small_offsets}))
         profiles = [f"idm{f:.1f}" for f in cfg.speed_fractions] + ["stop"]
         if near_junction and line is None:
@@ -247,7 +278,7 @@ class ExpertPolicy(Policy):
         # chosen last step keeps its blend, so that replanning does not restart a lane change
         start_s = np.full(n, s0)
         start_d = np.full(n, d0)
-        v_move = max(v0, min(float(route.speed_limit_at(s0)), v0 + 4.0))
+        v_move = max(v0, min(float(tables.speed_limit_at(s0)), v0 + 4.0))
         length = np.full(n, max(20.0, cfg.lane_change_time * v_move))
         if self._transition is not None:
             target, t_s, t_d, t_len = self._transition
@@ -257,22 +288,12 @@ class ExpertPolicy(Policy):
             if abs(expected - d0) < 1.0:
                 start_s[same], start_d[same], length[same] = t_s, t_d, t_len
 
-        def expand(values, s):
-            return values.reshape((-1,) + (1,) * (np.ndim(s) - 1))
-
         def offset_at(s):  # (P, ...) lateral offset of each proposal's path at route s
-            u = (s - expand(start_s, s)) / expand(length, s)
-            d_from = expand(start_d, s)
-            return d_from + (expand(lat, s) - d_from) * _smoothstep(u)
+            shape = (-1,) + (1,) * (np.ndim(s) - 1)
+            u = (s - start_s.reshape(shape)) / length.reshape(shape)
+            d_from = start_d.reshape(shape)
+            return d_from + (lat.reshape(shape) - d_from) * _smoothstep(u)
 
-        # agent coordinates along the route
-        if forecast.count:
-            a_s, a_d = window.project(forecast.positions)
-            a_heading_rel = forecast.headings - route.heading_at(a_s)
-            a_speed_along = forecast.speeds * np.cos(a_heading_rel)
-        # longitudinal simulation (IDM / stop) along each path, in route s
-        s = np.full(n, s0)
-        v = np.full(n, v0)
         fractions = np.array(
             [
                 cfg.speed_fractions[i] if i < len(cfg.speed_fractions) else 1.0
@@ -282,48 +303,69 @@ class ExpertPolicy(Policy):
         )
         is_stop = np.array([p == "stop" for p in prof])
         is_go = np.array([p == "go" for p in prof])
-        s_hist = np.empty((n, steps + 1))
-        v_hist = np.empty((n, steps + 1))
-        s_hist[:, 0], v_hist[:, 0] = s, v
         half_len = 0.5 * self.params.length
+        # agent coordinates along the route, and what of the IDM's lead search does not depend
+        # on the ego's own progress: each path's offset where each agent is (step, P, A)
+        if forecast.count:
+            a_s, a_d = window.project(forecast.positions)
+            a_heading_rel = forecast.headings - tables.heading_at(a_s)
+            a_speed_along = forecast.speeds * np.cos(a_heading_rel)
+            path_d = offset_at(np.broadcast_to(a_s[:, :steps], (n, a_s.shape[0], steps)))
+            corridor = 0.5 * (self.params.width + forecast.widths)[None, :, None] + 0.3
+            in_lane = np.abs(a_d[None, :, :steps] - path_d) < corridor  # (P, A, T)
+            if is_go.any():
+                # "go" crosses the junction briskly: it follows traffic going its way only
+                crossing = np.cos(a_heading_rel[:, :steps]) < math.cos(math.pi / 4)
+                in_lane &= ~(is_go[:, None, None] & crossing[None, :, :])
+            # only agents ever in a path's lane can lead (in their order: the same argmin)
+            ever = np.flatnonzero(in_lane.any(axis=(0, 2)))
+            in_lane = np.ascontiguousarray(in_lane[:, ever].transpose(2, 0, 1))  # (T, P, A)
+            agent_s = np.ascontiguousarray(a_s[ever, :steps].T)  # (T, A)
+            lead_speed = np.ascontiguousarray(a_speed_along[ever, :steps].T)
+            agent_half = 0.5 * forecast.lengths[None, ever]
+            # steps at which no agent is in any path's lane: no leader (IDM's free road)
+            leads = in_lane.any(axis=(1, 2)).tolist()
+        else:
+            leads = [False] * steps
+        # longitudinal simulation (IDM / stop) along each path, in route s
+        s = np.full(n, s0)
+        v = np.full(n, v0)
+        s_hist = np.empty((steps + 1, n))
+        v_hist = np.empty((steps + 1, n))
+        s_hist[0], v_hist[0] = s, v
         # through a junction the ego drives on briskly, to clear it quickly
         a_max = max(cfg.idm_accel, cfg.junction.accel) if near_junction else cfg.idm_accel
+        preview_times = np.linspace(0.0, cfg.preview_s, 4)[None, :]
+        # the speed limit the proposals preview, if it is the same wherever they can get to
+        a_top = max(a_max, -cfg.stop_decel)
+        v_top = v0 + steps * cfg.dt * max(a_top, 0.0) + 1.0
+        s_top = s0 + steps * cfg.dt * v_top + max(cfg.preview_s, 0.0) * max(v_top, 5.0) + 1.0
+        fixed = tables.constant_speed_limit(s0, s_top) if cfg.preview_s >= 0.0 else None
+        v_target_fixed = None if fixed is None else np.maximum(fractions * np.full(n, fixed), 0.5)
+        rows = np.arange(n)
+        idm_denominator = 2.0 * math.sqrt(cfg.idm_accel * cfg.idm_decel)
         for k in range(steps):
-            preview = (
-                s[:, None]
-                + np.linspace(0.0, cfg.preview_s, 4)[None, :] * np.maximum(v, 5.0)[:, None]
-            )
-            limit = route.speed_limit_at(preview).min(axis=1)
-            v_target = np.maximum(fractions * limit, 0.5)
-            gap = np.full(n, np.inf)
-            v_lead = np.zeros(n)
-            if forecast.count:
-                sa = a_s[:, k]  # (A,)
-                da = a_d[:, k]
-                path_d = offset_at(np.broadcast_to(sa, (n, sa.size)))  # (P, A)
-                corridor = 0.5 * (self.params.width + forecast.widths)[None, :] + 0.3
-                in_lane = np.abs(da[None, :] - path_d) < corridor
-                ahead = sa[None, :] - s[:, None]
-                g = ahead - half_len - 0.5 * forecast.lengths[None, :]
-                valid = in_lane & (ahead > 0.0)
-                if is_go.any():
-                    # "go" crosses the junction briskly: it follows traffic going its way only
-                    crossing = np.cos(a_heading_rel[:, k]) < math.cos(math.pi / 4)
-                    valid &= ~(is_go[:, None] & crossing[None, :])
-                g = np.where(valid, g, np.inf)
-                lead = g.argmin(axis=1)
-                gap = g[np.arange(n), lead]
-                v_lead = np.where(np.isfinite(gap), a_speed_along[lead, k], 0.0)
-            gap_c = np.maximum(gap, 0.1)
-            s_star = (
-                cfg.idm_min_gap
-                + v * cfg.idm_headway
-                + v * (v - v_lead) / (2.0 * math.sqrt(cfg.idm_accel * cfg.idm_decel))
-            )
-            s_star = np.maximum(s_star, cfg.idm_min_gap)
+            if v_target_fixed is None:
+                preview = s[:, None] + preview_times * np.maximum(v, 5.0)[:, None]
+                limit = tables.speed_limit_at(preview).min(axis=1)
+                v_target = np.maximum(fractions * limit, 0.5)
+            else:
+                v_target = v_target_fixed
             free = 1.0 - (v / v_target) ** 4
-            inter = np.where(np.isfinite(gap), (s_star / gap_c) ** 2, 0.0)
-            acc = a_max * (free - inter)
+            if leads[k]:
+                ahead = agent_s[k][None, :] - s[:, None]
+                g = np.where(in_lane[k] & (ahead > 0.0), ahead - half_len - agent_half, np.inf)
+                lead = g.argmin(axis=1)
+                gap = g[rows, lead]
+                led = np.isfinite(gap)
+                v_lead = np.where(led, lead_speed[k][lead], 0.0)
+                gap_c = np.maximum(gap, 0.1)
+                s_star = cfg.idm_min_gap + v * cfg.idm_headway + v * (v - v_lead) / idm_denominator
+                s_star = np.maximum(s_star, cfg.idm_min_gap)
+                inter = np.where(led, (s_star / gap_c) ** 2, 0.0)
+                acc = a_max * (free - inter)
+            else:
+                acc = a_max * free  # no leader: the interaction term is 0
             if line is not None:
                 # stop the centre at the line: once stopping there needs `line_decel`, brake
                 # at the deceleration that does it; on the line, hold still
@@ -331,25 +373,27 @@ class ExpertPolicy(Policy):
                 needed = v * v / (2.0 * np.maximum(to_line, 0.05))
                 acc = np.where(needed > cfg.line_decel, np.minimum(acc, -needed), acc)
                 acc = np.where(to_line < 0.3, -cfg.stop_decel, acc)
-            acc = np.clip(acc, -cfg.stop_decel, a_max)
+            acc = np.minimum(np.maximum(acc, -cfg.stop_decel), a_max)
             acc = np.where(is_stop, -cfg.stop_decel, acc)
             v_new = np.maximum(v + acc * cfg.dt, 0.0)
             s = s + 0.5 * (v + v_new) * cfg.dt
             v = v_new
-            s_hist[:, k + 1], v_hist[:, k + 1] = s, v
+            s_hist[k + 1], v_hist[k + 1] = s, v
+        s_hist = np.ascontiguousarray(s_hist.T)
+        v_hist = np.ascontiguousarray(v_hist.T)
 
-        d_hist = offset_at(s_hist)
         u_hist = (s_hist - start_s[:, None]) / length[:, None]
+        d_hist = start_d[:, None] + (lat - start_d)[:, None] * _smoothstep(u_hist)
         dd_ds = (lat - start_d)[:, None] * _smoothstep_slope(u_hist) / length[:, None]
-        centre = route.position_at(s_hist)
-        heading = route.heading_at(s_hist)
+        centre = tables.position_at(s_hist)
+        heading = tables.heading_at(s_hist)
         normal = np.stack([-np.sin(heading), np.cos(heading)], axis=-1)
         ref_xy = centre + d_hist[..., None] * normal
         ref_yaw = heading + np.arctan(dd_ds)
         reference = np.concatenate([ref_xy, ref_yaw[..., None], v_hist[..., None]], axis=-1)
 
         rollout = self._track_batch(state, reference)
-        terms = self._score(rollout, s_hist, forecast, route, window, s0, lat)
+        terms = self._score(rollout, s_hist, forecast, tables, window, s0, lat)
         w = cfg.weights
         weighted = (
             w[0] * terms["progress"]
@@ -390,6 +434,68 @@ class ExpertPolicy(Policy):
         cfg = self.config
         p = self.params
         n, horizon = reference.shape[0], reference.shape[1] - 1
+        if self.model.integrator != "euler":
+            return self._track_batch_states(state, reference)
+        dt = check_dt(cfg.dt)
+        omega, zeta = 1.2, 0.9
+        # the law and the bicycle's arithmetic element by element, on (x; y), yaw and speed
+        # rows, with the reference's trigonometry done at once: e = (e_lat; e_lon)
+        ref = np.ascontiguousarray(reference[:, 1:].transpose(1, 2, 0))  # (T, 4, P)
+        ref_pos, ref_yaw, ref_v = ref[:, :2], ref[:, 2], ref[:, 3]
+        ref_sin, ref_cos = np.sin(ref_yaw), np.cos(ref_yaw)
+        along_dx = np.stack([-ref_sin, ref_cos], axis=1)  # (T, 2, P)
+        along_dy = np.stack([ref_cos, ref_sin], axis=1)
+        state = np.asarray(state, dtype=float)
+        positions = np.empty((horizon + 1, 2, n))
+        yaws = np.empty((horizon + 1, n))
+        speeds = np.empty((horizon + 1, n))
+        positions[0], yaws[0], speeds[0] = state[:2, None], state[2], state[3]
+        wheels = np.empty((horizon, n))
+        accels = np.empty((horizon, n))
+        pos, yaw, speed = positions[0], yaws[0], speeds[0]
+        # the speed rule of the bicycle acts only beyond its speed limits, which speeds that
+        # start inside them and change by at most 2.5 or stop_decel m/s^2 may never reach
+        reach = horizon * dt * max(2.5, abs(cfg.stop_decel)) + 1e-6
+        saturate = not (p.min_speed + reach < float(state[3]) < p.max_speed - reach)
+        gain_lat = omega**2
+        gain_yaw = 2 * zeta * omega
+        two_pi = 2 * np.pi
+        for k in range(horizon):
+            d = pos - ref_pos[k]
+            e = along_dx[k] * d[0] + along_dy[k] * d[1]
+            e_yaw = (yaw - ref_yaw[k] + np.pi) % two_pi - np.pi
+            v = np.maximum(speed, 2.0)
+            wheel = -(p.wheelbase / v**2) * (gain_lat * e[0] + gain_yaw * v * e_yaw)
+            wheel = np.minimum(np.maximum(wheel, -p.max_wheel_angle), p.max_wheel_angle)
+            accel = (ref_v[k] - speed) / cfg.dt - 0.5 * e[1]
+            accel = np.minimum(np.maximum(accel, -cfg.stop_decel), 2.5)
+            wheels[k], accels[k] = wheel, accel
+            pos, yaw, speed = self.model.euler_step_planar(
+                pos, yaw, speed, accel, wheel, dt, saturate
+            )
+            positions[k + 1], yaws[k + 1], speeds[k + 1] = pos, yaw, speed
+        # what the bicycle's step checks on each of its inputs
+        if not (
+            np.isfinite(positions[:-1]).all()
+            and np.isfinite(yaws[:-1]).all()
+            and np.isfinite(speeds[:-1]).all()
+            and np.isfinite(accels).all()
+            and np.isfinite(wheels).all()
+        ):
+            raise ValueError("the tracked rollout contains NaN or infinity")
+        if horizon and np.abs(wheels).max() >= math.pi / 2:
+            raise ValueError("wheel_angle must satisfy |wheel_angle| < pi/2")
+        out = np.empty((n, horizon + 1, 4))
+        out[..., :2] = positions.transpose(2, 0, 1)
+        out[..., 2] = yaws.T
+        out[..., 3] = speeds.T
+        return out
+
+    def _track_batch_states(self, state: np.ndarray, reference: np.ndarray) -> np.ndarray:
+        """:meth:`_track_batch` on full states, for any integrator of the bicycle."""
+        cfg = self.config
+        p = self.params
+        n, horizon = reference.shape[0], reference.shape[1] - 1
         x = np.broadcast_to(state, (n, 4)).copy()
         out = np.empty_like(reference)
         out[:, 0] = x
@@ -419,19 +525,38 @@ class ExpertPolicy(Policy):
         ego_c = _circles(rollout[..., :2], rollout[..., 2], np.full((n, t1), p.length))  # (P,T,3,2)
         collide_t = np.full(n, np.inf)
         ttc_bad = np.zeros(n, dtype=bool)
+        projections = []  # time to collision: constant-velocity projections of the ego
+        for tau in cfg.ttc_times:
+            shift = round(tau / cfg.dt)
+            if shift >= t1:
+                continue
+            vel = rollout[:, :-shift, 3:4] * np.stack(
+                [np.cos(rollout[:, :-shift, 2]), np.sin(rollout[:, :-shift, 2])], -1
+            )
+            projections.append((shift, rollout[:, :-shift, :2] + tau * vel))
         if forecast.count:
-            ag_c = _circles(
-                forecast.positions,
-                forecast.headings,
-                np.broadcast_to(forecast.lengths[:, None], forecast.headings.shape),
-            )  # (A,T,3,2)
             r_ag = np.hypot(forecast.lengths / 6.0, forecast.widths / 2.0)  # (A,)
             limit = radius_ego + r_ag + cfg.collision_margin  # (A,)
-            diff = ego_c[:, None, :, :, None, :] - ag_c[None, :, :, None, :, :]  # P,A,T,3,3,2
-            dist = np.sqrt((diff**2).sum(-1)).min(axis=(-1, -2))  # P,A,T
+            # a box's circles lie within a third of its length of its centre: an agent that
+            # stays farther than that from every rollout (and projection) cannot come close
+            spread = (p.length + forecast.lengths) / 3.0 + _PRUNE_MARGIN
+            relevant = _comes_within(rollout[..., :2], forecast.positions, limit + spread)
+            for shift, proj in projections:
+                reach = radius_ego + r_ag + spread
+                relevant |= _comes_within(proj, forecast.positions[:, shift:], reach)
+            near = np.flatnonzero(relevant)
+        if forecast.count and near.size:
+            positions = forecast.positions[near]
+            headings = forecast.headings[near]
+            lengths = forecast.lengths[near]
+            ag_c = _circles(
+                positions, headings, np.broadcast_to(lengths[:, None], headings.shape)
+            )  # (A,T,3,2)
+            r_ag, limit = r_ag[near], limit[near]
+            dist = _circle_distance(ego_c[:, None, :], ag_c[None])  # P,A,T
             hit = dist < limit[None, :, None]
             # at-fault filter: agents behind the ego (rear-end by them) and a stopped ego
-            rel = forecast.positions[None, :, :, :] - rollout[:, None, :, :2]
+            rel = positions[None, :, :, :] - rollout[:, None, :, :2]
             yaw = rollout[:, None, :, 2]
             lon = np.cos(yaw) * rel[..., 0] + np.sin(yaw) * rel[..., 1]
             latr = -np.sin(yaw) * rel[..., 0] + np.cos(yaw) * rel[..., 1]
@@ -442,18 +567,9 @@ class ExpertPolicy(Policy):
             any_t = at_fault.any(axis=1)  # P,T
             first = np.where(any_t.any(axis=1), any_t.argmax(axis=1), -1)
             collide_t = np.where(first >= 0, first * cfg.dt, np.inf)
-            # time to collision: constant-velocity projections of the ego against the forecast
-            for tau in cfg.ttc_times:
-                shift = round(tau / cfg.dt)
-                if shift >= t1:
-                    continue
-                vel = rollout[:, :-shift, 3:4] * np.stack(
-                    [np.cos(rollout[:, :-shift, 2]), np.sin(rollout[:, :-shift, 2])], -1
-                )
-                proj = rollout[:, :-shift, :2] + tau * vel
+            for shift, proj in projections:
                 pc = _circles(proj, rollout[:, :-shift, 2], np.full(proj.shape[:2], p.length))
-                dd = pc[:, None, :, :, None, :] - ag_c[None, :, shift:, None, :, :]
-                dmin = np.sqrt((dd**2).sum(-1)).min(axis=(-1, -2))
+                dmin = _circle_distance(pc[:, None], ag_c[None, :, shift:])
                 hit_ttc = (
                     (dmin < (radius_ego + r_ag)[None, :, None])
                     & ~behind[:, :, :-shift]

@@ -60,7 +60,9 @@ def lane_poses(
     formulas as their methods); other lane types fall back to a loop.
     """
     s = np.asarray(longitudinal, dtype=float)
-    d = np.broadcast_to(np.asarray(lateral, dtype=float), s.shape)
+    d = np.asarray(lateral, dtype=float)
+    if d.shape != s.shape:
+        d = np.broadcast_to(d, s.shape)
     kind = type(lane)
     if kind is SineLane:
         phase = lane.pulsation * s + lane.phase

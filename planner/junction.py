@@ -35,6 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from planner.local_path import RouteTables
 from sim.infractions import priority_vehicles
 
 
@@ -159,13 +160,14 @@ def simulate_go(
     threshold = cfg.yield_decel - scale * cfg.decel_margin
     wheelbase = float(getattr(ego, "LENGTH", 5.0))
     dt = cfg.dt
+    tables = RouteTables(route)
     s, v = float(s0), max(float(v0), 0.0)
     prev = {id(o): float(o.speed) for o in road.vehicles}
     for _ in range(round(cfg.horizon_s / dt)):
         # the ego's command: IDM on the route, behind what drives its way ahead of it
-        target = max(float(route.speed_limit_at(s)), 1.0)
+        target = max(float(tables.speed_limit_at(s)), 1.0)
         accel = cfg.accel * (1.0 - (v / target) ** 4)
-        heading = float(route.heading_at(s))
+        heading = float(tables.heading_at(s))
         direction = np.array([math.cos(heading), math.sin(heading)])
         for other in road.vehicles:
             if other is ego:
@@ -181,7 +183,7 @@ def simulate_go(
         accel = max(accel, -5.0)
         v_next = max(v + accel * dt, 0.0)
         s_next = s + 0.5 * (v + v_next) * dt
-        curvature = (float(route.heading_at(s_next + 1.0)) - heading + math.pi) % (
+        curvature = (float(tables.heading_at(s_next + 1.0)) - heading + math.pi) % (
             2.0 * math.pi
         ) - math.pi
         ego.action = {"steering": _steering_for(curvature, wheelbase), "acceleration": accel}
@@ -190,8 +192,8 @@ def simulate_go(
         road.step(dt)
         # put the ego where the profile says
         s, v = s_next, v_next
-        ego.position = route.position_at(s).astype(float)
-        ego.heading = float(route.heading_at(s))
+        ego.position = tables.position_at(s).astype(float)
+        ego.heading = float(tables.heading_at(s))
         ego.speed = v
         ego.on_state_update()
         if ego.crashed:
