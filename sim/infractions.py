@@ -70,6 +70,23 @@ class InfractionMonitor:
         conflict zone means the ego failed to give way.
     yield_min_speed : float
         Only a vehicle that was moving at least this fast [m/s] can brake for the ego.
+    route_deviation_m : float
+        Farther than this from the route's centreline [m] is a route deviation (CARLA
+        leaderboard 2.0: 30 m), which ends the episode (``offroute``).
+    off_route_time_s : float
+        Time off every lane of the route's roads [s] that is a route deviation too.
+    wrong_way_time_s : float
+        Time driving against the direction of the lane the ego is on [s] (heading more than
+        90 degrees from it, moving) before it counts as ``wrong_way`` (the penalty: nuPlan's
+        driving-direction compliance, 0.5).
+
+    Attributes
+    ----------
+    on_route : bool
+        Whether the ego is on a lane of the route's roads after the last update (progress
+        made off them does not count, :func:`sim.metrics.credited_progress`).
+    offroute : bool
+        Whether the ego has deviated from the route (the runner then ends the episode).
 
     Notes
     -----
@@ -88,6 +105,9 @@ class InfractionMonitor:
         speeding_time_s: float = 1.0,
         yield_decel: float = 3.0,
         yield_min_speed: float = 0.5,
+        route_deviation_m: float = 30.0,
+        off_route_time_s: float = 1.0,
+        wrong_way_time_s: float = 1.0,
     ) -> None:
         self.spec = spec
         self.dt = dt
@@ -105,6 +125,14 @@ class InfractionMonitor:
         self._zone_recorded = [False] * len(spec.speed_limit_zones)
         self._yield_recorded = False
         self._prev_speeds: dict[int, float] = {}
+        self.route_deviation_m = float(route_deviation_m)
+        self.off_route_time_s = float(off_route_time_s)
+        self.wrong_way_time_s = float(wrong_way_time_s)
+        self.on_route = True
+        self.offroute = False
+        self._off_route_time = 0.0
+        self._wrong_way_time = 0.0
+        self._wrong_way_recorded = False
 
     def _add(self, kind: str, time: float, detail: str) -> None:
         self.infractions.append(Infraction(kind, round(time, 3), detail))
@@ -115,12 +143,10 @@ class InfractionMonitor:
         ego = env.ego
         if ego.crashed and not self._crash_recorded:
             self._crash_recorded = True
-            static = [o for o in road.objects if getattr(o, "hit", False)]
-            others = [v for v in road.vehicles if v is not ego and v.crashed]
-            if static and not others:
-                self._add("collision_static", time, type(static[0]).__name__)
-            else:
-                self._add("collision_vehicle", time, type(others[0]).__name__ if others else "")
+            kind, what = _collided_with(road, ego)
+            self._add(kind, time, what)
+        self._check_route(env, ego, time)
+        self._check_direction(ego, time)
         if not ego.on_road:
             self._offroad_time += self.dt
             if self._offroad_time >= self.offroad_time_s - 1e-9 and not self._offroad_recorded:
@@ -142,6 +168,36 @@ class InfractionMonitor:
         if self.spec.priority_traffic and not self._yield_recorded:
             self._check_yield(env, ego, route_s, time)
         self._prev_speeds = {id(v): float(v.speed) for v in road.vehicles}
+
+    def _check_route(self, env, ego, time: float) -> None:
+        """Track whether the ego is on the route's roads, and record a route deviation."""
+        route = getattr(env, "route", None)
+        if route is None or self.offroute:
+            return
+        roads = {tuple(index[:2]) for index in route.lane_indices}
+        self.on_route = ego.lane_index is not None and tuple(ego.lane_index[:2]) in roads
+        self._off_route_time = 0.0 if self.on_route else self._off_route_time + self.dt
+        _, lateral = route.project(ego.position)
+        far = abs(float(lateral)) > self.route_deviation_m
+        if far or self._off_route_time >= self.off_route_time_s - 1e-9:
+            self.offroute = True
+            where = f"{abs(float(lateral)):.1f} m from the route" if far else "off its roads"
+            self._add("offroute", time, f"route deviation: {where}")
+
+    def _check_direction(self, ego, time: float) -> None:
+        """Record driving against the direction of the ego's lane for ``wrong_way_time_s``."""
+        lane = ego.lane
+        if lane is None or self._wrong_way_recorded:
+            return
+        longitudinal = float(lane.local_coordinates(ego.position)[0])
+        delta = (float(ego.heading) - float(lane.heading_at(longitudinal)) + math.pi) % (
+            2.0 * math.pi
+        ) - math.pi
+        against = abs(delta) > 0.5 * math.pi and float(ego.speed) > 0.5
+        self._wrong_way_time = self._wrong_way_time + self.dt if against else 0.0
+        if self._wrong_way_time >= self.wrong_way_time_s - 1e-9:
+            self._wrong_way_recorded = True
+            self._add("wrong_way", time, f"against the lane {ego.lane_index} for 1 s")
 
     def _check_yield(self, env, ego, route_s: float, time: float) -> None:
         zone = getattr(env, "conflict_zone_s", None)
@@ -170,6 +226,23 @@ class InfractionMonitor:
                 self._yield_recorded = True
                 self._add("failure_to_yield", time, f"priority vehicle braked {decel:.1f} m/s^2")
                 return
+
+
+def _collided_with(road, ego) -> tuple[str, str]:
+    """Return the infraction kind and what the crashed ego hit: the nearest crashed thing.
+
+    highway-env marks both parties of a collision ``crashed`` (solid objects included; a
+    non-solid marker is only ``hit`` and stops nothing), so the nearest crashed vehicle or
+    object to the ego is what it hit: an object is a static collision, a vehicle a vehicle one.
+    """
+    crashed = [(o, True) for o in road.objects if getattr(o, "crashed", False)]
+    crashed += [(v, False) for v in road.vehicles if v is not ego and v.crashed]
+    if not crashed:
+        return "collision_vehicle", ""
+    other, static = min(
+        crashed, key=lambda item: float(np.hypot(*(item[0].position - ego.position)))
+    )
+    return ("collision_static" if static else "collision_vehicle"), type(other).__name__
 
 
 def traffic_speed(road, ego, radius: float = 50.0) -> float:

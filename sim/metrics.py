@@ -26,6 +26,12 @@ PENALTIES: dict[str, float] = {
     "speeding": 0.80,
     "failure_to_yield": 0.70,
     "timeout": 0.70,
+    # nuPlan's driving-direction compliance scores 0.5 for driving against the traffic
+    # direction over a short distance (0 beyond 6 m); Bench2Drive has no counterpart.
+    "wrong_way": 0.50,
+    # CARLA leaderboard 2.0 ends the route at a route deviation; its score is the route
+    # completion up to there, with no multiplier of its own.
+    "offroute": 1.00,
 }
 
 ABILITY_GROUPS = ("merging", "overtaking", "emergency_brake", "give_way", "traffic_signs")
@@ -75,9 +81,14 @@ class EpisodeTrace:
         Wall time of each policy call [ms].
     infractions : list of Infraction
     termination : str
-        "arrived", "crashed", "timeout" or "offroad".
+        "arrived", "crashed", "timeout", "offroad", "offroute" or (stock environments) "ended".
     events : list of dict
         Fallbacks and other notes the policy reported.
+    on_route : ndarray of bool, shape (T+1,), optional
+        Whether the ego was on a lane of the route's roads at each state (progress made off
+        them does not count towards the route completion); all true when not recorded.
+    env_return : float
+        The environment's own summed reward (NaN when not recorded).
     """
 
     scenario_id: str
@@ -94,16 +105,21 @@ class EpisodeTrace:
     infractions: list[Infraction] = field(default_factory=list)
     termination: str = "timeout"
     events: list[dict] = field(default_factory=list)
+    on_route: np.ndarray | None = None
+    env_return: float = math.nan
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """Return the numeric parts, for ``np.savez``."""
-        return {
+        arrays = {
             "states": self.states,
             "controls": self.controls,
             "route_s": self.route_s,
             "traffic_speed": self.traffic_speed,
             "planning_ms": self.planning_ms,
         }
+        if self.on_route is not None:
+            arrays["on_route"] = self.on_route
+        return arrays
 
 
 @dataclass(frozen=True)
@@ -123,6 +139,8 @@ class EpisodeMetrics:
     termination: str
     infractions: list[dict]
     steps: int
+    mean_speed: float = math.nan
+    env_return: float = math.nan
 
     def to_dict(self) -> dict:
         """Return a JSON-ready dictionary."""
@@ -144,7 +162,7 @@ def score_episode(trace: EpisodeTrace) -> EpisodeMetrics:
     """Score one episode."""
     if trace.goal_s <= 0:
         raise ValueError(f"goal_s must be positive, got {trace.goal_s}")
-    progress = float(np.max(trace.route_s)) if trace.route_s.size else 0.0
+    progress = credited_progress(trace.route_s, trace.on_route)
     completion = 100.0 * min(max(progress / trace.goal_s, 0.0), 1.0)
     if trace.termination == "arrived":
         completion = 100.0
@@ -168,7 +186,39 @@ def score_episode(trace: EpisodeTrace) -> EpisodeMetrics:
         termination=trace.termination,
         infractions=[asdict(i) | {"penalty": i.penalty} for i in infractions],
         steps=len(trace.controls),
+        mean_speed=float(np.mean(trace.states[:, 3])) if len(trace.states) else math.nan,
+        env_return=float(trace.env_return),
     )
+
+
+def credited_progress(route_s: np.ndarray, on_route: np.ndarray | None = None) -> float:
+    """Return the route progress that counts: forward progress made off the route is not.
+
+    As the CARLA leaderboard 2.0 does, the route completion does not count the part of the
+    route driven outside the route's lanes (the lanes of its roads, which a lane change may
+    use): each step's forward progress counts only where the ego ends it on them.
+
+    Parameters
+    ----------
+    route_s : ndarray, shape (T+1,)
+        Route arc length of the ego per state [m].
+    on_route : ndarray of bool, shape (T+1,), optional
+        Whether the ego was on the route's roads (all true when None).
+
+    Returns
+    -------
+    float
+        The farthest arc length reached, less the forward progress made off the route [m].
+    """
+    route_s = np.asarray(route_s, dtype=float)
+    if route_s.size == 0:
+        return 0.0
+    if on_route is None:
+        return float(np.max(route_s))
+    on_route = np.asarray(on_route, dtype=bool)
+    forward = np.maximum(np.diff(route_s), 0.0) * ~on_route[1:]
+    off = np.concatenate([[0.0], np.cumsum(forward)])
+    return float(np.max(route_s - off))
 
 
 def aggregate(episodes: list[EpisodeMetrics], planning_ms: np.ndarray | None = None) -> dict:

@@ -108,6 +108,8 @@ class Episode:
         self.states = [np.array([*ego.position, ego.heading, ego.speed], dtype=float)]
         self.route_s = [self.s_now]
         self.traffic = [traffic_speed(core.road, ego)]
+        self.on_route = [True]
+        self.env_return = 0.0
         self.controls: list[np.ndarray] = []
         self.planning_ms: list[float] = []
         self.events: list[dict] = []
@@ -159,7 +161,8 @@ class Episode:
         action = amap.to_env_action(accel, wheel)
         if self.injector is not None:
             self.injector.applied(*amap.from_env_action(action))
-        _, _, terminated, truncated, info = self.env.step(action)
+        _, reward, terminated, truncated, info = self.env.step(action)
+        self.env_return += float(reward)
         self.step = step = step + 1
         ego = core.ego
         self.s_now = float(self.route.project(ego.position, s_hint=self.s_now)[0])
@@ -167,10 +170,14 @@ class Episode:
         self.route_s.append(self.s_now)
         self.traffic.append(traffic_speed(core.road, ego))
         self.monitor.update(core, self.s_now, step * DT)
+        self.on_route.append(self.monitor.on_route)
         if self.render:
             self.frames.append(self.env.render())
         if terminated or truncated:
             self.termination = info.get("termination", "timeout" if truncated else "crashed")
+            self.done = True
+        elif self.monitor.offroute:  # a route deviation ends the episode (CARLA leaderboard)
+            self.termination = "offroute"
             self.done = True
 
     def result(self) -> EpisodeResult:
@@ -196,6 +203,8 @@ class Episode:
                 infractions=infractions,
                 termination=self.termination,
                 events=self.events,
+                on_route=np.array(self.on_route, dtype=bool),
+                env_return=self.env_return,
             )
             return EpisodeResult(trace, score_episode(trace), self.frames)
         finally:

@@ -1,11 +1,14 @@
-"""Overtaking: pass a stalled or a slow vehicle and return to the route lane.
+"""Overtaking: pass a stalled vehicle, a slow vehicle or roadworks and return to the route lane.
 
-Both run on a straight two-lane road; the ego drives in the right lane (lane 1), which is
+All run on a straight two-lane road; the ego drives in the right lane (lane 1), which is
 also the route lane, and the goal lies in that lane well past the obstacle, so the ego has to
-change to the left lane, pass, and change back.
+change to the left lane, pass, and change back. The roadworks are highway-env ``Obstacle``
+objects (solid): hitting one is a collision with a static object.
 """
 
 from __future__ import annotations
+
+from highway_env.vehicle.objects import Obstacle
 
 from sim.scenarios.straight import StraightRoadScenario, uniform
 from sim.scenarios.vehicles import HAZARD_COLOR, StoppedVehicle, TrafficVehicle
@@ -45,3 +48,32 @@ class OvertakeSlowEnv(StraightRoadScenario):
         slow.enable_lane_change = False
         slow.color = HAZARD_COLOR
         self.add_stream(0, uniform(self, -80.0, -20.0), 300.0, (60.0, 120.0), (22.0, 25.0))
+
+
+class OvertakeRoadworksEnv(StraightRoadScenario):
+    """Cones close the ego lane over 30 m (roadworks); traffic flows in the left lane."""
+
+    SCENARIO_ID = "hydranext/overtake-roadworks-v0"
+    SEGMENTS = ((600.0, 25.0),)
+    GOAL_X = 330.0
+    CONE_SPACING = 5.0
+    CONE_SIZE = 0.6
+
+    def _make_vehicles(self) -> None:
+        self.add_ego_at(40.0, uniform(self, 19.0, 22.0))
+        start = uniform(self, 170.0, 210.0)
+        lane_index, longitudinal = self.lane_at(self.ROUTE_LANE, start)
+        lane = self.road.network.get_lane(lane_index)
+        # a taper from the lane's right edge to its left one, then a closed stretch
+        width = float(lane.width_at(longitudinal))
+        for k in range(7):
+            offset = 0.5 * width - k * width / 3.0 if k < 4 else -0.5 * width + 0.5 * self.CONE_SIZE
+            self._cone(lane, longitudinal + k * self.CONE_SPACING, offset)
+        self.add_stream(0, uniform(self, -100.0, -40.0), 330.0, (40.0, 90.0), (20.0, 24.0))
+
+    def _cone(self, lane, longitudinal: float, lateral: float) -> None:
+        cone = Obstacle(
+            self.road, lane.position(longitudinal, lateral), lane.heading_at(longitudinal)
+        )
+        cone.LENGTH = cone.WIDTH = self.CONE_SIZE
+        self.road.objects.append(cone)

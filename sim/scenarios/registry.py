@@ -91,6 +91,14 @@ _SPECS: tuple[ScenarioSpec, ...] = (
         entry_point="sim.scenarios.traffic_signs:YieldJunctionEnv",
         priority_traffic=True,
     ),
+    ScenarioSpec(
+        id="hydranext/overtake-roadworks-v0",
+        group="overtaking",
+        description="Cones (solid highway-env obstacles) close the ego lane over 30 m; merge "
+        "left through traffic, pass and return.",
+        time_limit_s=25.0,
+        entry_point="sim.scenarios.overtaking:OvertakeRoadworksEnv",
+    ),
 )
 
 SCENARIOS: dict[str, ScenarioSpec] = {spec.id: spec for spec in _SPECS}

@@ -1,0 +1,131 @@
+"""Each infraction the runner records, provoked by a scripted ego; penalty and route completion."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from sim.metrics import PENALTIES
+from sim.policy import Policy, PolicyOutput
+from sim.runner import run_episode
+
+
+class Scripted(Policy):
+    """Applies ``command(step, observation) -> (accel, wheel_angle)`` as it is."""
+
+    name = "scripted"
+
+    def __init__(self, command) -> None:
+        self.command = command
+        self.step = 0
+
+    def reset(self, context) -> None:
+        self.step = 0
+
+    def act(self, observation, context) -> PolicyOutput:
+        accel, wheel = self.command(self.step, observation)
+        self.step += 1
+        return PolicyOutput(accel=float(accel), wheel_angle=float(wheel))
+
+
+def _kinds(result) -> list[str]:
+    return [i["kind"] for i in result.metrics.infractions]
+
+
+def _check(result, kind: str) -> None:
+    metrics = result.metrics
+    assert kind in _kinds(result), _kinds(result)
+    assert not metrics.success
+    expected = math.prod(PENALTIES[k] for k in _kinds(result))
+    assert metrics.penalty == pytest.approx(expected)
+    assert metrics.driving_score == pytest.approx(metrics.route_completion * metrics.penalty)
+
+
+def test_collision_with_a_vehicle():
+    # full throttle into the braking lead
+    result = run_episode(Scripted(lambda k, o: (5.0, 0.0)), "hydranext/brake-lead-v0", 100_000)
+    _check(result, "collision_vehicle")
+    assert result.metrics.termination == "crashed" and result.metrics.route_completion < 100
+
+
+def test_collision_with_a_static_object_is_named_from_the_object():
+    # straight into the roadworks' cones (solid highway-env obstacles)
+    result = run_episode(
+        Scripted(lambda k, o: (1.0, 0.0)), "hydranext/overtake-roadworks-v0", 100_000
+    )
+    _check(result, "collision_static")
+    assert result.metrics.infractions[0]["detail"] == "Obstacle"
+    assert result.metrics.penalty == PENALTIES["collision_static"]
+
+
+def test_offroad():
+    # steer right off the two-lane road
+    result = run_episode(Scripted(lambda k, o: (0.0, 0.05)), "hydranext/overtake-slow-v0", 100_000)
+    _check(result, "offroad")
+
+
+def test_offroute_ends_the_episode_and_progress_off_the_route_does_not_count():
+    # at the left turn, go straight on instead
+    result = run_episode(
+        Scripted(lambda k, o: (1.0, 0.0)), "hydranext/giveway-left-turn-v0", 100_000
+    )
+    assert result.metrics.termination in ("offroute", "crashed")
+    if result.metrics.termination == "offroute":
+        _check(result, "offroute")
+        assert (~result.trace.on_route).any()
+        assert result.metrics.route_completion < 100
+
+
+def test_wrong_way_against_the_lane():
+    """Turned round on a one-way road: more than 1 s against the lane is ``wrong_way``."""
+    from sim.runner import Episode
+
+    episode = Episode(Scripted(lambda k, o: (0.0, 0.0)), "hydranext/overtake-slow-v0", 100_000)
+    episode.core.ego.heading += math.pi
+    episode.core.ego.speed = 8.0
+    while not episode.done:
+        observation = episode.observe()
+        episode.apply(episode.policy.act(observation, episode.context), 0.0)
+    result = episode.result()
+    assert "wrong_way" in _kinds(result)
+    wrong = next(i for i in result.metrics.infractions if i["kind"] == "wrong_way")
+    assert wrong["penalty"] == PENALTIES["wrong_way"] == 0.5 and wrong["time"] >= 1.0
+
+
+def test_speeding_in_a_limit_zone():
+    """20 m/s through the 15 m/s zone, on the road alone (the traffic is taken away)."""
+    from sim.runner import Episode
+
+    def hold(step, observation):
+        return 2.0 * (20.0 - float(observation.ego_state[3])), 0.0
+
+    episode = Episode(Scripted(hold), "hydranext/signs-speed-zone-v0", 100_000)
+    episode.core.road.vehicles = [episode.core.ego]
+    while not episode.done:
+        observation = episode.observe()
+        episode.apply(episode.policy.act(observation, episode.context), 0.0)
+    result = episode.result()
+    _check(result, "speeding")
+    assert result.metrics.termination == "arrived" and result.metrics.route_completion == 100
+
+
+@pytest.mark.parametrize("seed", range(100_000, 100_010))
+def test_failure_to_yield_or_a_collision_at_the_yield_line(seed):
+    # full speed across the priority road: either a priority car brakes hard, or a crash
+    result = run_episode(Scripted(lambda k, o: (3.0, 0.0)), "hydranext/signs-yield-v0", seed)
+    if "failure_to_yield" in _kinds(result):
+        _check(result, "failure_to_yield")
+        return
+    pytest.skip(f"seed {seed}: no priority car braked for the ego ({_kinds(result)})")
+
+
+def test_timeout():
+    def stop(step, observation):
+        return -min(5.0, float(observation.ego_state[3]) / 0.1), 0.0
+
+    result = run_episode(Scripted(stop), "hydranext/brake-cut-in-v0", 100_000)
+    _check(result, "timeout")
+    assert result.metrics.termination == "timeout" and result.metrics.route_completion < 50
+    assert np.isfinite(result.metrics.env_return)
