@@ -94,7 +94,13 @@ def write_report(
             "|---|---|---|---|---|---|",
         ]
         for e in failures:
-            kinds = ", ".join(i["kind"] for i in e["infractions"]) or "-"
+            kinds = (
+                ", ".join(
+                    i["kind"] + ("" if i.get("at_fault", True) else " (not at fault)")
+                    for i in e["infractions"]
+                )
+                or "-"
+            )
             lines.append(
                 f"| {e['policy']} | {e['scenario_id']} | {e['seed']} | {e['termination']} | "
                 f"{e['driving_score']:.1f} | {kinds} |"

@@ -133,9 +133,10 @@ class InfractionMonitor:
         self._off_route_time = 0.0
         self._wrong_way_time = 0.0
         self._wrong_way_recorded = False
+        self._prev_ego_speed = math.inf
 
-    def _add(self, kind: str, time: float, detail: str) -> None:
-        self.infractions.append(Infraction(kind, round(time, 3), detail))
+    def _add(self, kind: str, time: float, detail: str, at_fault: bool = True) -> None:
+        self.infractions.append(Infraction(kind, round(time, 3), detail, at_fault))
 
     def update(self, env, route_s: float, time: float) -> None:
         """Check the state after a policy step."""
@@ -143,8 +144,8 @@ class InfractionMonitor:
         ego = env.ego
         if ego.crashed and not self._crash_recorded:
             self._crash_recorded = True
-            kind, what = _collided_with(road, ego)
-            self._add(kind, time, what)
+            kind, what, at_fault = _collided_with(road, ego, self._prev_ego_speed)
+            self._add(kind, time, what, at_fault)
         self._check_route(env, ego, time)
         self._check_direction(ego, time)
         if not ego.on_road:
@@ -168,6 +169,7 @@ class InfractionMonitor:
         if self.spec.priority_traffic and not self._yield_recorded:
             self._check_yield(env, ego, route_s, time)
         self._prev_speeds = {id(v): float(v.speed) for v in road.vehicles}
+        self._prev_ego_speed = float(ego.speed)
 
     def _check_route(self, env, ego, time: float) -> None:
         """Track whether the ego is on the route's roads, and record a route deviation."""
@@ -228,21 +230,31 @@ class InfractionMonitor:
                 return
 
 
-def _collided_with(road, ego) -> tuple[str, str]:
-    """Return the infraction kind and what the crashed ego hit: the nearest crashed thing.
+def _collided_with(road, ego, ego_speed: float) -> tuple[str, str, bool]:
+    """Return the infraction kind, what the crashed ego hit, and whether the ego was at fault.
 
     highway-env marks both parties of a collision ``crashed`` (solid objects included; a
     non-solid marker is only ``hit`` and stops nothing), so the nearest crashed vehicle or
     object to the ego is what it hit: an object is a static collision, a vehicle a vehicle one.
+    The ego is not at fault when it was standing (``ego_speed`` before the step below 0.5
+    m/s) or was hit from behind by a faster vehicle.
     """
     crashed = [(o, True) for o in road.objects if getattr(o, "crashed", False)]
     crashed += [(v, False) for v in road.vehicles if v is not ego and v.crashed]
     if not crashed:
-        return "collision_vehicle", ""
-    other, static = min(
-        crashed, key=lambda item: float(np.hypot(*(item[0].position - ego.position)))
-    )
-    return ("collision_static" if static else "collision_vehicle"), type(other).__name__
+        return "collision_vehicle", "", ego_speed >= 0.5
+
+    def distance(item) -> float:
+        return float(np.hypot(*(item[0].position - ego.position)))
+
+    other, static = min(crashed, key=distance)
+    c, s = math.cos(ego.heading), math.sin(ego.heading)
+    offset = other.position - ego.position
+    behind = c * offset[0] + s * offset[1] < 0.0
+    closing = float(other.speed) * math.cos(other.heading - ego.heading) > float(ego.speed)
+    at_fault = ego_speed >= 0.5 and not (not static and behind and closing)
+    kind = "collision_static" if static else "collision_vehicle"
+    return kind, type(other).__name__, at_fault
 
 
 def traffic_speed(road, ego, radius: float = 50.0) -> float:

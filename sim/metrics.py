@@ -39,11 +39,17 @@ ABILITY_GROUPS = ("merging", "overtaking", "emergency_brake", "give_way", "traff
 
 @dataclass(frozen=True)
 class Infraction:
-    """One infraction: its kind (a key of :data:`PENALTIES`), time [s] and a detail text."""
+    """One infraction: its kind (a key of :data:`PENALTIES`), time [s] and a detail text.
+
+    ``at_fault`` is False for a collision the ego did not cause (it was standing, or was hit
+    from behind): the penalty applies all the same, and the reports show it apart, as the
+    CARLA leaderboard's analysis separates them.
+    """
 
     kind: str
     time: float
     detail: str = ""
+    at_fault: bool = True
 
     def __post_init__(self) -> None:
         if self.kind not in PENALTIES:

@@ -129,3 +129,18 @@ def test_timeout():
     _check(result, "timeout")
     assert result.metrics.termination == "timeout" and result.metrics.route_completion < 50
     assert np.isfinite(result.metrics.env_return)
+
+
+def test_a_standing_ego_hit_from_behind_is_not_at_fault():
+    """Parked in its lane, the ego is run into: the collision counts, but not as its fault."""
+    from sim.runner import Episode
+
+    episode = Episode(Scripted(lambda k, o: (0.0, 0.0)), "hydranext/signs-speed-zone-v0", 100_001)
+    episode.core.ego.speed = 0.0
+    while not episode.done:
+        observation = episode.observe()
+        episode.apply(episode.policy.act(observation, episode.context), 0.0)
+    result = episode.result()
+    crash = [i for i in result.metrics.infractions if i["kind"] == "collision_vehicle"]
+    assert crash and crash[0]["at_fault"] is False
+    assert result.metrics.penalty <= PENALTIES["collision_vehicle"]
