@@ -49,7 +49,11 @@ def test_specs_are_short_and_describe_their_checks():
     with pytest.raises(ValueError, match="group"):
         ScenarioSpec("x", "driving", "d", 15.0, "m:C")
     with pytest.raises(ValueError, match="time_limit_s"):
-        ScenarioSpec("x", "merging", "d", 60.0, "m:C")
+        ScenarioSpec("hydranext/x-v0", "merging", "d", 60.0, "m:C")
+    with pytest.raises(ValueError, match="time_limit_s"):
+        ScenarioSpec("highway-v0", "overtaking", "d", 0.0, "m:C")
+    # A stock environment keeps its own (longer) duration.
+    assert ScenarioSpec("highway-v0", "overtaking", "d", 40.0, "m:C").time_limit_s == 40.0
 
 
 def test_resolve_scenarios():
