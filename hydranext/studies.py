@@ -8,8 +8,14 @@ from pathlib import Path
 DEFAULT_COMPARISON = "expert,traj+pid,traj+ctrl,dp-traj,mpc-projection,hydranext"
 """What ``hydranext eval`` compares without ``--policy``."""
 
-DEFAULT_BATCH = 1
-"""Episodes a worker of ``hydranext eval`` steps in lock-step unless ``--batch`` says."""
+DEFAULT_BATCH = 16
+"""Episodes a worker of ``hydranext eval`` steps in lock-step unless ``--batch`` says.
+
+Chosen by ``hydranext bench throughput --batch 16`` (docs/results.md, "Evaluation
+throughput"): 1.37x the single path's env-steps per second for ``hydranext`` with both workers
+busy. Rule-based episodes are bit-identical either way; learned ones agree to float rounding
+(DS within 3e-7 in that run), so ``--batch 1`` is the path that reproduces a single episode.
+"""
 
 DEFAULT_REFERENCE = "traj+pid"
 """The policy the paired tables compare with (Hydra-MDP's way of driving)."""
