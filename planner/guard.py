@@ -7,10 +7,19 @@ agents keep their observed velocity (constant-velocity boxes from their tokens).
 control overlaps an agent's box within the horizon and braking would not hit anyone as soon,
 the guard replaces the control by the brake. An agent that would hit the ego however it brakes
 (from behind) is no reason to brake.
+
+The emergency brake (:func:`emergency_brake`) decides how hard a brake is: the actuation map's
+``brake = 1`` decelerates at 4 m/s^2, inside the comfort bound the learned decoders were trained
+with, while the vehicle (and highway-env's ``ContinuousAction``) can decelerate at 5 m/s^2. When
+the planner or the guard brakes and a brake at 4 m/s^2 held for ``emergency_horizon_s`` still
+hits an agent, but one at ``emergency_decel`` hits later or not at all, the step brakes at
+``emergency_decel``. It lives here, not in the actuation map, so that the control tuples (and the
+labels the decoders learned) keep their meaning.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -38,20 +47,33 @@ class GuardConfig:
         Rollout step [s] (the policy period).
     margin_m : float
         Added to the ego's half length and half width [m].
+    emergency_decel : float or None
+        Deceleration of the emergency brake [m/s^2] (:func:`emergency_brake`); the default is
+        highway-env's acceleration limit. ``None`` turns the emergency brake off.
+    emergency_horizon_s : float
+        How long the brakes are held when the emergency brake compares them [s].
 
     Raises
     ------
     ValueError
-        For a non-positive horizon or step, a step longer than the horizon, or a negative
-        margin; the message names the value.
+        For a non-positive horizon or step, a step longer than a horizon, a negative margin or
+        a non-positive emergency deceleration; the message names the value.
     """
 
     horizon_s: float = 1.0
     dt: float = 0.1
     margin_m: float = 0.2
+    emergency_decel: float | None = 5.0
+    emergency_horizon_s: float = 3.0
 
     def __post_init__(self) -> None:
-        for name in ("horizon_s", "dt", "margin_m"):
+        if self.emergency_decel is not None:
+            value = self.emergency_decel
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ValueError(f"emergency_decel must be a number or None, got {value!r}")
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"emergency_decel must be positive and finite, got {value!r}")
+        for name in ("horizon_s", "dt", "margin_m", "emergency_horizon_s"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 raise ValueError(f"{name} must be a number, got {value!r}")
@@ -59,8 +81,9 @@ class GuardConfig:
                 raise ValueError(f"margin_m must be finite and non-negative, got {value!r}")
             if name != "margin_m" and not (np.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be positive and finite, got {value!r}")
-        if self.dt > self.horizon_s:
-            raise ValueError(f"dt ({self.dt}) must not exceed horizon_s ({self.horizon_s})")
+        for name in ("horizon_s", "emergency_horizon_s"):
+            if self.dt > getattr(self, name):
+                raise ValueError(f"dt ({self.dt}) must not exceed {name} ({getattr(self, name)})")
 
     @property
     def steps(self) -> int:
@@ -247,3 +270,70 @@ def guard_control(
         return control, None
     reason = f"guard: holding the control hits agent {agent} in {hit_go * config.dt:.1f} s; braking"
     return Control(1, 0.0, control.steer), reason
+
+
+def emergency_brake(
+    control: Control,
+    agents: np.ndarray,
+    agent_mask: np.ndarray,
+    speed: float,
+    config: GuardConfig,
+    actuation: ActuationMap,
+    model: KinematicBicycle,
+) -> str | None:
+    """Return why a braking step must brake at ``config.emergency_decel``, or ``None``.
+
+    Both brakes (the actuation map's ``brake = 1`` and one at ``emergency_decel``, the same
+    steer) are held for ``emergency_horizon_s`` through the same rollout as the guard's; the
+    agents keep their observed velocity. The harder brake is chosen only when the ordinary one
+    hits an agent and the harder one hits nobody, or hits later (a follower that would hit the
+    ego sooner under the harder brake keeps the ordinary one).
+
+    Parameters
+    ----------
+    control : Control
+        The step's final control tuple; only a braking one can become an emergency brake.
+    agents, agent_mask
+        The observation's agent tokens and mask (ego frame).
+    speed : float
+        Current speed [m/s].
+    config : GuardConfig
+    actuation, model
+        The actuation map and bicycle the refinement rolls through.
+    """
+    if not control.brake or config.emergency_decel is None:
+        return None
+    if config.emergency_decel <= actuation.brake_decel:
+        return None
+    long = dataclasses.replace(config, horizon_s=config.emergency_horizon_s)
+    params = model.params
+    mask = reachable(agents, agent_mask, speed, params, long)
+    if not mask.any():
+        return None
+    brake = Control(1, 0.0, control.steer)
+    soft = hold_rollout(brake, speed, long.steps, actuation, model, long.dt)
+    hit_soft, agent = first_collision(soft, agents, mask, params, long)
+    if hit_soft is None:
+        return None
+    hard_map = dataclasses.replace(actuation, brake_decel=config.emergency_decel)
+    hard = hold_rollout(brake, speed, long.steps, hard_map, model, long.dt)
+    hit_hard, _ = first_collision(hard, agents, mask, params, long)
+    if hit_hard is not None and hit_hard <= hit_soft:
+        return None
+    return (
+        f"emergency: a {actuation.brake_decel:g} m/s^2 brake hits agent {agent} in "
+        f"{hit_soft * long.dt:.1f} s; braking at {config.emergency_decel:g} m/s^2"
+    )
+
+
+def emergency_accel(speed: float, config: GuardConfig, actuation: ActuationMap) -> float:
+    """Return the acceleration of the emergency brake at ``speed`` [m/s^2].
+
+    ``-emergency_decel``, faded to zero near standstill as the actuation map fades its brake,
+    within the vehicle's acceleration limit.
+    """
+    if config.emergency_decel is None:
+        raise ValueError("the emergency brake is off (emergency_decel is None)")
+    fade = min(max(speed / actuation.stop_speed, -1.0), 1.0)
+    limit = actuation.vehicle.max_accel
+    return min(max(-config.emergency_decel * fade, -limit), limit)

@@ -56,7 +56,7 @@ from learned.pi_traj import ScoreWeights
 from learned.schema import TRAJ_DT, TRAJ_STEPS
 from planner.branches import SAFE_CONTROL, LearnedPolicy
 from planner.comfort import ComfortConfig, ComfortStage
-from planner.guard import GuardConfig, guard_control
+from planner.guard import GuardConfig, emergency_accel, emergency_brake, guard_control
 from planner.refinement import (
     POLICY_HZ,
     RefinementConfig,
@@ -234,7 +234,8 @@ class HydraNeXtConfig:
     guard : GuardConfig or None
         The collision guard on the final control (:mod:`planner.guard`, an extension: brake
         when holding the control for a second hits an agent extrapolated at its observed
-        velocity and braking would not); ``None`` switches it off.
+        velocity and braking would not; and its emergency brake, at 5 m/s^2 when the ordinary
+        4 m/s^2 brake still hits); ``None`` switches it off.
     score_weights : ScoreWeights or None
         pi_traj's inference-score weights; the checkpoint's calibrated ones when ``None``
         (``ScoreWeights()`` are the public release's: 0.5 on imitation, 0.1 on each metric).
@@ -664,6 +665,23 @@ class HydraNeXtPolicy(ProposalSampling, LearnedPolicy):
         if reason is not None:
             info["guard"] = reason
             record.control = control
+        start = time.perf_counter()
+        try:
+            emergency = emergency_brake(
+                record.control,
+                observation.agents,
+                observation.agent_mask,
+                speed,
+                self.config.guard,
+                actuation,
+                bicycle,
+            )
+        except Exception as exc:  # noqa: BLE001 - keep the ordinary brake on a failure
+            record.fallbacks.append(f"emergency check failed: {type(exc).__name__}: {exc}")
+            emergency = None
+        record.timings_ms["guard"] += 1e3 * (time.perf_counter() - start)
+        if emergency is not None:
+            info["emergency"] = emergency
         return record
 
     def _track_t(self, traj: np.ndarray, observation: Observation, speed: float) -> Control:
@@ -692,8 +710,12 @@ class HydraNeXtPolicy(ProposalSampling, LearnedPolicy):
         actuation, _ = default_models()
         accel, wheel = actuation.to_physical(record.control.as_array(), speed)
         physical = None
+        if "emergency" in info:
+            accel = emergency_accel(speed, self.config.guard, actuation)
+            physical = (float(accel), float(wheel))
         if self._comfort is not None:
-            accel, wheel = self._comfort.apply(accel, wheel, speed, emergency="guard" in info)
+            urgent = "guard" in info or "emergency" in info
+            accel, wheel = self._comfort.apply(accel, wheel, speed, emergency=urgent)
             physical = (float(accel), float(wheel))
         if self._tracker is not None and self.config.sync_tracker:
             self._tracker.set_applied_input(float(accel), float(wheel))

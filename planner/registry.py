@@ -127,6 +127,15 @@ def _guard(config: HydraNeXtConfig, on: object) -> HydraNeXtConfig:
     return dataclasses.replace(config, guard=guard)
 
 
+def _emergency(config: HydraNeXtConfig, on: object) -> HydraNeXtConfig:
+    if config.guard is None:
+        raise ValueError("the emergency brake is part of the guard, which is off")
+    decel = GuardConfig().emergency_decel if on else None
+    return dataclasses.replace(
+        config, guard=dataclasses.replace(config.guard, emergency_decel=decel)
+    )
+
+
 @dataclass(frozen=True)
 class VariantKey:
     """One ``key=value`` of a ``hydranext@...`` variant.
@@ -163,6 +172,9 @@ VARIANT_KEYS: dict[str, VariantKey] = {
     ),
     "tbrake": VariantKey(str, _field("t_brake"), "T's brake vote: tracker or tcp"),
     "guard": VariantKey(_on_off, _guard, "the collision guard: on or off"),
+    "emergency": VariantKey(
+        _on_off, _emergency, "the guard's 5 m/s^2 emergency brake: on or off (needs the guard)"
+    ),
     "score": VariantKey(
         _score, _field("score_weights"), "pi_traj's score weights: release or checkpoint"
     ),

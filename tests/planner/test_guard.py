@@ -9,7 +9,13 @@ import pytest
 
 from dynamics import Control
 from dynamics.geometry import boxes_overlap
-from planner.guard import GuardConfig, first_collision, guard_control
+from planner.guard import (
+    GuardConfig,
+    emergency_accel,
+    emergency_brake,
+    first_collision,
+    guard_control,
+)
 from planner.refinement import default_models
 from sim.observation import AGENT_FEATURES
 
@@ -149,6 +155,9 @@ def test_guard_brakes_for_a_stopped_car_and_not_for_one_from_behind():
         ({"margin_m": float("nan")}, "margin_m"),
         ({"horizon_s": 0.05}, "dt"),
         ({"horizon_s": "1"}, "horizon_s"),
+        ({"emergency_decel": 0.0}, "emergency_decel"),
+        ({"emergency_decel": "5"}, "emergency_decel"),
+        ({"emergency_horizon_s": 0.05}, "emergency_horizon_s"),
     ],
 )
 def test_bad_guard_config_names_the_value(kwargs, named):
@@ -238,3 +247,39 @@ def test_hold_rollout_equals_the_refinement_rollout(speed):
         (want,) = rollout_batch([seq], speed, ACTUATION, BICYCLE)
         got = hold_rollout(control, speed, 10, ACTUATION, BICYCLE)
         np.testing.assert_allclose(got, want[0], rtol=0, atol=1e-12)
+
+
+def braked_distance(speed: float, decel: float, steps: int = 30, dt: float = 0.1) -> float:
+    """Distance of an Euler rollout braking at ``decel`` from ``speed`` (no fade above 0.5 m/s)."""
+    return sum(dt * max(speed - decel * k * dt, 0.0) for k in range(steps))
+
+
+def test_emergency_brake_only_when_the_ordinary_brake_hits_and_the_hard_one_does_not():
+    cfg = GuardConfig()
+    brake = Control(1, 0.0, 0.0)
+    soft, hard = braked_distance(25.0, 4.0), braked_distance(25.0, 5.0)  # 57.6 m, 53.25 m
+    assert soft == pytest.approx(57.6) and hard == pytest.approx(53.25)
+    contact = BICYCLE.params.length / 2 + cfg.margin_m + 2.5  # centre distance at contact
+    between = agent_row(contact + 0.5 * (soft + hard), 0.0)[None]
+    reason = emergency_brake(brake, between, np.array([True]), 25.0, cfg, ACTUATION, BICYCLE)
+    assert reason is not None and "5 m/s^2" in reason
+    # far enough for 4 m/s^2 within the horizon: no emergency
+    far = agent_row(contact + soft + 1.0, 0.0)[None]
+    assert emergency_brake(brake, far, np.array([True]), 25.0, cfg, ACTUATION, BICYCLE) is None
+    # so close that even 5 m/s^2 hits as soon: nothing gained, the ordinary brake stays
+    near = agent_row(contact + 1.0, 0.0)[None]
+    assert emergency_brake(brake, near, np.array([True]), 25.0, cfg, ACTUATION, BICYCLE) is None
+    # a control that does not brake, or the emergency brake off: never
+    cruise = Control(0, 0.3, 0.0)
+    assert emergency_brake(cruise, between, np.array([True]), 25.0, cfg, ACTUATION, BICYCLE) is None
+    off = GuardConfig(emergency_decel=None)
+    assert emergency_brake(brake, between, np.array([True]), 25.0, off, ACTUATION, BICYCLE) is None
+
+
+def test_emergency_accel_is_the_limit_and_fades_at_standstill():
+    cfg = GuardConfig()
+    assert emergency_accel(20.0, cfg, ACTUATION) == -5.0
+    assert emergency_accel(0.25, cfg, ACTUATION) == pytest.approx(-2.5)
+    assert emergency_accel(0.0, cfg, ACTUATION) == 0.0
+    with pytest.raises(ValueError, match="off"):
+        emergency_accel(10.0, GuardConfig(emergency_decel=None), ACTUATION)
