@@ -79,17 +79,26 @@ def survey(scenario_ids: list[str], seeds: list[int], policy_names: list[str]) -
         )
 
 
+STANDSTILL_S = 8.0
+"""A traffic vehicle standing still (below :data:`STANDSTILL_SPEED`) longer than this [s]
+counts as a deadlock in :func:`traffic_survey`."""
+
+STANDSTILL_SPEED = 0.1
+"""Speed below which a vehicle stands still [m/s]."""
+
+
 def parked_episode(scenario_id: str, seed: int) -> dict:
     """Run one episode with the ego parked at its start; report the traffic's own collisions.
 
     The ego is stopped at reset and held with a zero action (it cannot roll). A collision
-    between two other vehicles counts; one with the parked ego is reported apart.
+    between two other vehicles counts; one with the parked ego is reported apart. The longest
+    time any uncrashed traffic vehicle stood still is measured at the policy frequency.
 
     Returns
     -------
     dict
         ``traffic_collision`` (bool), ``ego_hit`` (bool), ``time`` of the first traffic
-        collision [s] (None without), ``steps``.
+        collision [s] (None without), ``steps``, ``max_standstill`` [s].
     """
     env = make_env(scenario_id)
     try:
@@ -97,19 +106,32 @@ def parked_episode(scenario_id: str, seed: int) -> dict:
         core = env.unwrapped
         ego = core.ego
         ego.speed = 0.0
+        period = 1.0 / core.config["policy_frequency"]
         first, steps, done = None, 0, False
+        standing: dict[int, float] = {}
+        longest = 0.0
         while not done:
             _, _, terminated, truncated, _ = env.step(np.zeros(2))
             steps += 1
             crashed = [v for v in core.road.vehicles if v is not ego and v.crashed]
             if first is None and len(crashed) >= 2 - int(ego.crashed) and not ego.crashed:
-                first = steps / core.config["policy_frequency"]
+                first = steps * period
+            present = {}
+            for vehicle in core.road.vehicles:
+                if vehicle is ego or vehicle.crashed:
+                    continue
+                key = id(vehicle)
+                still = vehicle.speed < STANDSTILL_SPEED
+                present[key] = standing.get(key, 0.0) + period if still else 0.0
+                longest = max(longest, present[key])
+            standing = present
             done = terminated or truncated
         return {
             "traffic_collision": first is not None,
             "ego_hit": bool(ego.crashed),
             "time": first,
             "steps": steps,
+            "max_standstill": round(longest, 3),
         }
     finally:
         env.close()
@@ -121,28 +143,39 @@ def traffic_survey(scenario_ids: list[str], seeds: list[int]) -> dict:
     Returns
     -------
     dict
-        ``{scenario_id: {"seeds": N, "traffic_collisions": K, "ego_hit": H, "collided_seeds":
-        [...]}}``.
+        ``{scenario_id: {"seeds": N, "traffic_collisions": K, "ego_hit": H, "deadlocks": D,
+        "collided_seeds": [...], "deadlock_seeds": [...], "max_standstill": S}}``; a deadlock
+        is an episode in which a traffic vehicle stood still for more than
+        :data:`STANDSTILL_S`, ``max_standstill`` the longest standstill over the episodes [s].
     """
     out = {}
     for scenario_id in scenario_ids:
         runs = {seed: parked_episode(scenario_id, seed) for seed in seeds}
         bad = [seed for seed, run in runs.items() if run["traffic_collision"]]
+        stuck = [seed for seed, run in runs.items() if run["max_standstill"] > STANDSTILL_S]
         out[scenario_id] = {
             "seeds": len(seeds),
             "traffic_collisions": len(bad),
             "ego_hit": sum(run["ego_hit"] for run in runs.values()),
+            "deadlocks": len(stuck),
             "collided_seeds": bad,
+            "deadlock_seeds": stuck,
+            "max_standstill": max((run["max_standstill"] for run in runs.values()), default=0.0),
         }
     return out
 
 
 def format_traffic(results: dict) -> str:
     """Return the markdown table of :func:`traffic_survey`."""
-    lines = ["| scenario | seeds | traffic collisions | parked ego hit |", "|---|---|---|---|"]
+    lines = [
+        "| scenario | seeds | traffic collisions | parked ego hit "
+        f"| standstill > {STANDSTILL_S:g} s | longest standstill [s] |",
+        "|---|---|---|---|---|---|",
+    ]
     for scenario_id, row in results.items():
         lines.append(
-            f"| {scenario_id} | {row['seeds']} | {row['traffic_collisions']} | {row['ego_hit']} |"
+            f"| {scenario_id} | {row['seeds']} | {row['traffic_collisions']} | {row['ego_hit']} "
+            f"| {row['deadlocks']} | {row['max_standstill']:.1f} |"
         )
     return "\n".join(lines)
 

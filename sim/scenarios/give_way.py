@@ -7,7 +7,8 @@ from highway_env.envs.roundabout_env import RoundaboutEnv
 from sim.route import Route, lanes_along_path
 from sim.scenarios.base import ScenarioEnv
 from sim.scenarios.junction import Arrival, IntersectionScenario
-from sim.scenarios.vehicles import TrafficVehicle, plan_route
+from sim.scenarios.vehicles import plan_route
+from sim.scenarios.yielding import JunctionVehicle, LanePath, setup
 
 RING_NODES = ("se", "ex", "ee", "nx", "ne", "wx", "we", "sx")
 """The roundabout's ring nodes, in driving order."""
@@ -36,9 +37,11 @@ class LeftTurnEnv(IntersectionScenario):
 class RoundaboutEntryEnv(ScenarioEnv, RoundaboutEnv):
     """The ego enters the roundabout from the south; traffic on the ring has priority.
 
-    As in highway-env's roundabout the road is not regulated: ring traffic follows its IDM
-    and brakes only for what is in its lane. Ring lanes get priority 1 and the accesses 0, so
-    that a policy can tell who has the right of way.
+    Ring lanes get priority 1 and the accesses 0, so that a policy can tell who has the right
+    of way. Ring traffic is :class:`~sim.scenarios.yielding.JunctionVehicle`: it keeps its
+    lane (no lane changes), brakes for whatever is on its path (also a car between a ring lane
+    and an exit), does not give way to the entering ego, and a car leaving from the inner lane
+    gives way to the outer lane's traffic before it crosses it.
     """
 
     SCENARIO_ID = "hydranext/giveway-roundabout-v0"
@@ -79,7 +82,8 @@ class RoundaboutEntryEnv(ScenarioEnv, RoundaboutEnv):
         raise ValueError("upstream distance exceeds the ring")
 
     def _make_vehicles(self) -> None:
-        self._add_ego(("ser", "ses", 0), float(self.np_random.uniform(85.0, 95.0)), 8.0)
+        ego = self._add_ego(("ser", "ses", 0), float(self.np_random.uniform(85.0, 95.0)), 8.0)
+        ego.path = LanePath(self.road.network, self.route.lane_indices)
         exits = ("exr", "nxr", "wxr", "sxr")
         upstream = float(self.np_random.uniform(10.0, 30.0))
         while upstream < 145.0:
@@ -87,15 +91,16 @@ class RoundaboutEntryEnv(ScenarioEnv, RoundaboutEnv):
             if self.np_random.uniform() < 0.15:
                 lane_index = (lane_index[0], lane_index[1], 0)
             speed = float(self.np_random.uniform(8.0, 10.0))
-            vehicle = TrafficVehicle.make_on_lane(self.road, lane_index, longitudinal, speed)
+            vehicle = JunctionVehicle.make_on_lane(self.road, lane_index, longitudinal, speed)
             vehicle.target_speed = RING_SPEED_LIMIT
             plan_route(vehicle, exits[int(self.np_random.integers(len(exits)))])
             vehicle.randomize_behavior()
+            setup(vehicle)
             self.road.vehicles.append(vehicle)
             upstream += float(self.np_random.uniform(12.0, 28.0))
 
     def _on_simulation_step(self, dt: float) -> None:
-        def leaving(vehicle: TrafficVehicle) -> bool:
+        def leaving(vehicle: JunctionVehicle) -> bool:
             _from, _to, _ = vehicle.lane_index
             if not _to.endswith("r") or _from.endswith("r"):
                 return False

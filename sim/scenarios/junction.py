@@ -2,10 +2,14 @@
 
 The road is ``IntersectionEnv``'s (a ``RegulatedRoad``): approaches 0 south, 1 west, 2 north,
 3 east; the horizontal road (1 and 3) has priority 3 for straight and right-turn lanes and 2 for
-left turns, the vertical road priority 1 and 0. Traffic is :class:`IntersectionIDMVehicle`, so
-the stock environment's writes to ``IDMVehicle`` class attributes never happen, and new traffic
-enters on a schedule of simulated arrival times drawn at reset (not one spawn attempt per
-policy step, which made the stock traffic grow with the policy frequency).
+left turns, the vertical road priority 1 and 0. Traffic is
+:class:`~sim.scenarios.yielding.IntersectionJunctionVehicle` (highway-env's intersection IDM
+parameters on a subclass, so the stock environment's writes to ``IDMVehicle`` class attributes
+never happen): it gives way by those priorities at its stop line (the end of its approach)
+with gap acceptance, and the road's own regulation is off. The ego carries its route as a
+path, so traffic of lower priority gives way to it and traffic of higher priority does not.
+New traffic enters on a schedule of simulated arrival times drawn at reset (not one spawn
+attempt per policy step, which made the stock traffic grow with the policy frequency).
 """
 
 from __future__ import annotations
@@ -18,7 +22,8 @@ from highway_env.envs.intersection_env import IntersectionEnv
 
 from sim.route import Route, lanes_along_path
 from sim.scenarios.base import ScenarioEnv
-from sim.scenarios.vehicles import IntersectionIDMVehicle, plan_route
+from sim.scenarios.vehicles import plan_route
+from sim.scenarios.yielding import IntersectionJunctionVehicle, LanePath, setup
 
 
 @dataclass(frozen=True)
@@ -91,16 +96,18 @@ class IntersectionScenario(ScenarioEnv, IntersectionEnv):
 
     def _make_vehicles(self) -> None:
         ego_lane = (f"o{self.EGO_APPROACH}", f"ir{self.EGO_APPROACH}", 0)
-        self._add_ego(ego_lane, float(self.np_random.uniform(58.0, 66.0)), 8.0)
+        ego = self._add_ego(ego_lane, float(self.np_random.uniform(58.0, 66.0)), 8.0)
+        ego.path = LanePath(self.road.network, self.route.lane_indices)
+        self.road.regulated = False  # the traffic gives way on its own (sim.scenarios.yielding)
         self.arrivals = sorted(self._traffic(), key=lambda arrival: arrival.time)
         self.spawned = []
         self._next_arrival = 0
         self._spawn_due()
 
-    def spawn(self, arrival: Arrival) -> IntersectionIDMVehicle | None:
+    def spawn(self, arrival: Arrival) -> IntersectionJunctionVehicle | None:
         """Add a vehicle for ``arrival`` unless another one is within the spawn clearance."""
         lane_index = (f"o{arrival.approach}", f"ir{arrival.approach}", 0)
-        vehicle = IntersectionIDMVehicle.make_on_lane(
+        vehicle = IntersectionJunctionVehicle.make_on_lane(
             self.road, lane_index, longitudinal=arrival.longitudinal, speed=arrival.speed
         )
         for other in self.road.vehicles:
@@ -108,6 +115,7 @@ class IntersectionScenario(ScenarioEnv, IntersectionEnv):
                 return None
         plan_route(vehicle, f"o{arrival.destination}")
         vehicle.randomize_behavior()
+        setup(vehicle)
         self.road.vehicles.append(vehicle)
         self.spawned.append(arrival)
         return vehicle
@@ -120,7 +128,7 @@ class IntersectionScenario(ScenarioEnv, IntersectionEnv):
                 return
             self._next_arrival += 1
 
-    def _is_leaving(self, vehicle: IntersectionIDMVehicle) -> bool:
+    def _is_leaving(self, vehicle: IntersectionJunctionVehicle) -> bool:
         _from, _to, _ = vehicle.lane_index
         if not (_from.startswith("il") and _to.startswith("o")):
             return False

@@ -114,7 +114,18 @@ class ConnectedRoad(_GeometricNeighbours, Road):
 
 
 class ConnectedRegulatedRoad(_GeometricNeighbours, RegulatedRoad):
-    """A ``RegulatedRoad`` (priorities at junctions) with geometric lane connections."""
+    """A ``RegulatedRoad`` (priorities at junctions) with geometric lane connections.
+
+    ``regulated = False`` switches highway-env's road rule off (``enforce_road_rules``), for
+    traffic that gives way on its own (``sim.scenarios.yielding``).
+    """
+
+    regulated: bool = True
+
+    def enforce_road_rules(self) -> None:
+        """Apply highway-env's yielding rule unless ``regulated`` is false."""
+        if self.regulated:
+            super().enforce_road_rules()
 
 
 def with_connected_lanes(road: Road, connected: bool = True) -> Road:

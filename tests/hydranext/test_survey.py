@@ -4,13 +4,21 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from hydranext.cli import main
 from hydranext.survey import parked_episode, traffic_survey
+
+JUNCTION_SCENARIOS = (
+    "hydranext/giveway-left-turn-v0",
+    "hydranext/giveway-roundabout-v0",
+    "hydranext/signs-yield-v0",
+)
 
 
 def test_a_parked_ego_episode_reports_traffic_collisions():
     run = parked_episode("hydranext/giveway-left-turn-v0", 100_000)
-    assert set(run) == {"traffic_collision", "ego_hit", "time", "steps"}
+    assert set(run) == {"traffic_collision", "ego_hit", "time", "steps", "max_standstill"}
     assert run["steps"] > 0 and not run["ego_hit"]
 
 
@@ -20,7 +28,18 @@ def test_the_command_writes_counts_per_scenario(tmp_path, capsys):
     assert main([*argv, "--json", str(out)]) == 0
     counts = json.loads(out.read_text())
     assert counts["hydranext/signs-yield-v0"]["seeds"] == 2
-    assert 0 <= counts["hydranext/signs-yield-v0"]["traffic_collisions"] <= 2
+    row = counts["hydranext/signs-yield-v0"]
+    assert row["traffic_collisions"] == 0 and row["collided_seeds"] == []
+    assert {"ego_hit", "deadlocks", "deadlock_seeds", "max_standstill"} <= set(row)
     assert "| hydranext/signs-yield-v0 | 2 |" in capsys.readouterr().out
     direct = traffic_survey(["hydranext/signs-yield-v0"], [100_000, 100_001])
     assert direct == counts
+
+
+@pytest.mark.parametrize("scenario_id", JUNCTION_SCENARIOS)
+def test_junction_traffic_does_not_collide_with_the_ego_parked(scenario_id):
+    for seed in (100_002, 100_003):
+        run = parked_episode(scenario_id, seed)
+        assert not run["traffic_collision"], (scenario_id, seed, run)
+        assert not run["ego_hit"], (scenario_id, seed, run)
+        assert run["max_standstill"] <= 8.0, (scenario_id, seed, run)
