@@ -145,6 +145,13 @@ class LanePath:
         self.length = float(self.s[-1])
         self.lines = self.s[np.asarray(line_ends, dtype=int)]
         self._s_list = self.s.tolist()
+        for array in (self.points, self.s, self.direction, self.priority, self.speed_limit):
+            array.setflags(write=False)
+        self.lines.setflags(write=False)
+
+    def __deepcopy__(self, memo: dict) -> LanePath:
+        """Return the path itself: it is never changed, so copies of a road can share it."""
+        return self
 
     def project(
         self, points: np.ndarray, start: float = 0.0, end: float = math.inf
@@ -192,13 +199,13 @@ _CONFLICT_CACHE: dict[tuple, tuple[Conflict, ...]] = {}
 
 
 def conflicts(path_a: LanePath, path_b: LanePath) -> tuple[Conflict, ...]:
-    """Return the conflicts between two paths (cached by their lane sequences).
+    """Return the conflicts between two paths (cached by their lanes and lengths).
 
     A stretch where the centrelines come within :data:`CONFLICT_DISTANCE` is one conflict,
     capped at :data:`CONFLICT_LENGTH` on each path. A stretch that contains the start of
     either path is a shared lane (one vehicle follows the other), not a conflict.
     """
-    key = (path_a.lanes, path_b.lanes)
+    key = (path_a.lanes, path_b.lanes, path_a.length, path_b.length)
     if key in _CONFLICT_CACHE:
         return _CONFLICT_CACHE[key]
     delta = path_a.points[:, None, :] - path_b.points[None, :, :]
@@ -220,20 +227,15 @@ def conflicts(path_a: LanePath, path_b: LanePath) -> tuple[Conflict, ...]:
     return result
 
 
-_PATH_CACHE: dict[tuple, LanePath] = {}
-
-
 def lane_path(
     network: RoadNetwork, lanes: tuple[LaneIndex, ...], stop_nodes: tuple[str, ...] = ()
 ) -> LanePath:
-    """Return the (cached) :class:`LanePath` of ``lanes`` on ``network``."""
-    key = (id(network), lanes, stop_nodes)
-    path = _PATH_CACHE.get(key)
-    if path is None or path.network_ref is not network:
-        path = LanePath(network, lanes, stop_nodes=stop_nodes)
-        path.network_ref = network
-        _PATH_CACHE[key] = path
-    return path
+    """Return the :class:`LanePath` of ``lanes`` on ``network``, cached on the network."""
+    cache = network.__dict__.setdefault("_lane_paths", {})
+    key = (lanes, stop_nodes)
+    if key not in cache:
+        cache[key] = LanePath(network, lanes, stop_nodes=stop_nodes)
+    return cache[key]
 
 
 def route_lanes(vehicle: Vehicle) -> tuple[LaneIndex, ...]:
@@ -344,7 +346,7 @@ class JunctionVehicle(TrafficVehicle):
     def plan(self) -> None:
         """(Re)build the path from the current lane and route; call after setting the route."""
         self._path = lane_path(self.road.network, route_lanes(self), self.STOP_NODES)
-        s, _ = self._path.project(np.asarray(self.position, dtype=float), 0.0, 20.0)
+        s, _ = self._path.project(np.asarray(self.position, dtype=float))
         self._s = float(s[0])
 
     @property
