@@ -41,6 +41,35 @@ def _plot_abilities(results: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def scenario_table(episodes: list[dict]) -> str:
+    """Return the markdown table of success, mean speed and crashes per scenario and policy.
+
+    One row per scenario (in the order first met), one column per policy (likewise); a cell is
+    ``SR % / mean speed m/s / crashes`` over that policy's episodes of that scenario, where a
+    crash is an episode that ended ``crashed``.
+    """
+    policies = list(dict.fromkeys(e["policy"] for e in episodes))
+    scenarios = list(dict.fromkeys(e["scenario_id"] for e in episodes))
+    lines = [
+        "| scenario | " + " | ".join(policies) + " |",
+        "|---|" + "---|" * len(policies),
+    ]
+    for scenario in scenarios:
+        cells = []
+        for policy in policies:
+            runs = [e for e in episodes if e["policy"] == policy and e["scenario_id"] == scenario]
+            if not runs:
+                cells.append("-")
+                continue
+            success = 100.0 * np.mean([e["success"] for e in runs])
+            speeds = [e["mean_speed"] for e in runs if e.get("mean_speed") is not None]
+            speed = f"{np.mean(speeds):.1f}" if speeds else "-"
+            crashes = sum(e["termination"] == "crashed" for e in runs)
+            cells.append(f"{success:.0f} / {speed} / {crashes}")
+        lines.append(f"| {scenario} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def write_report(
     out_dir: Path,
     results: dict,
@@ -83,6 +112,16 @@ def write_report(
             '"not resolved" where the interval contains 0.',
             "",
             paired,
+            "",
+        ]
+    if episodes:
+        lines += [
+            "## Per scenario",
+            "",
+            "Success rate %, mean speed [m/s] and crashed episodes of each policy "
+            f"({len(episodes)} episodes).",
+            "",
+            scenario_table(episodes),
             "",
         ]
     failures = [e for e in episodes if not e["success"]]

@@ -168,8 +168,13 @@ def score_episode(trace: EpisodeTrace) -> EpisodeMetrics:
     """Score one episode."""
     if trace.goal_s <= 0:
         raise ValueError(f"goal_s must be positive, got {trace.goal_s}")
+    # As on the CARLA leaderboard, the completion is of the route from where the ego started:
+    # the stretch of the route's first lane behind the start is not credited.
+    start = float(trace.route_s[0]) if len(trace.route_s) else 0.0
+    if trace.goal_s <= start:
+        raise ValueError(f"goal_s ({trace.goal_s}) must lie ahead of the start (s = {start})")
     progress = credited_progress(trace.route_s, trace.on_route)
-    completion = 100.0 * min(max(progress / trace.goal_s, 0.0), 1.0)
+    completion = 100.0 * min(max((progress - start) / (trace.goal_s - start), 0.0), 1.0)
     if trace.termination == "arrived":
         completion = 100.0
     infractions = list(trace.infractions)

@@ -129,6 +129,7 @@ class ScenarioEnv(AbstractEnv):
         self.termination: str | None = None
         self.conflict_zone_s: tuple[float, float] | None = None
         self._previous_route_s = 0.0
+        self.start_route_s = 0.0
         self._offroad_time = 0.0
         super().__init__(config=config, render_mode=render_mode)
 
@@ -218,6 +219,12 @@ class ScenarioEnv(AbstractEnv):
         self._offroad_time = 0.0
         self._update_route_state()
         self._previous_route_s = self.route_s
+        self.start_route_s = self.route_s
+        if self.route.goal_s <= self.start_route_s:
+            raise RuntimeError(
+                f"{type(self).__name__}: the ego starts at s = {self.start_route_s:.1f} m, at or "
+                f"past the goal (goal_s = {self.route.goal_s:.1f} m)"
+            )
 
     def _configure_road(self) -> None:
         """Adjust the road after it is built (speed limits, priorities); nothing by default."""
@@ -320,10 +327,15 @@ class ScenarioEnv(AbstractEnv):
     # ------------------------------------------------------------------ reward, info
     def _rewards(self, action: np.ndarray | None) -> dict[str, float]:
         return {
-            "progress": (self.route_s - self._previous_route_s) / self.route.goal_s,
+            "progress": (self.route_s - self._previous_route_s) / self._route_span,
             "collision": float(self.vehicle.crashed),
             "arrived": float(self.termination == "arrived"),
         }
+
+    @property
+    def _route_span(self) -> float:
+        """Route length from the ego's start to the goal [m]."""
+        return self.route.goal_s - self.start_route_s
 
     def _reward(self, action: np.ndarray | None) -> float:
         """Route progress as a fraction of the goal distance, plus the collision penalty."""
@@ -347,7 +359,9 @@ class ScenarioEnv(AbstractEnv):
             "termination": self.termination,
             "route_s": self.route_s,
             "route_lateral": self.route_lateral,
-            "route_completion": float(np.clip(self.route_s / self.route.goal_s, 0.0, 1.0)),
+            "route_completion": float(
+                np.clip((self.route_s - self.start_route_s) / self._route_span, 0.0, 1.0)
+            ),
         }
 
     # ------------------------------------------------------------------ rendering

@@ -46,6 +46,14 @@ def test_penalties_multiply_and_completion_counts():
     assert not m.success
 
 
+def test_completion_counts_from_where_the_ego_started():
+    # started 40 m along a route whose goal is at 100 m, crashed at 70 m: half of 60 m
+    m = score_episode(_trace(np.linspace(40, 70, 31), "crashed"))
+    assert m.route_completion == pytest.approx(50.0)
+    with pytest.raises(ValueError, match="ahead of the start"):
+        score_episode(_trace(np.linspace(100, 110, 11), "crashed"))
+
+
 def test_infraction_free_timeout_is_not_a_success():
     m = score_episode(_trace(np.linspace(0, 60, 61), "timeout", [Infraction("timeout", 20.0)]))
     assert m.driving_score == pytest.approx(60.0 * 0.7) and not m.success

@@ -377,3 +377,11 @@ def test_traffic_never_drives_backwards():
     assert min(speeds) >= 0.0
     assert squeezed.position[0] >= start
     env.close()
+
+
+def test_route_completion_starts_at_zero_where_the_ego_starts():
+    env = make_env("hydranext/signs-yield-v0")
+    _, info = env.reset(seed=0)
+    assert env.unwrapped.start_route_s > 0.0  # the ego starts along the route's first lane
+    assert info["route_completion"] == 0.0
+    env.close()
