@@ -8,7 +8,7 @@ from sim.route import Route, lanes_along_path
 from sim.scenarios.base import ScenarioEnv
 from sim.scenarios.junction import Arrival, IntersectionScenario
 from sim.scenarios.vehicles import plan_route
-from sim.scenarios.yielding import JunctionVehicle, LanePath, setup
+from sim.scenarios.yielding import LanePath, RingVehicle, setup
 
 RING_NODES = ("se", "ex", "ee", "nx", "ne", "wx", "we", "sx")
 """The roundabout's ring nodes, in driving order."""
@@ -38,7 +38,7 @@ class RoundaboutEntryEnv(ScenarioEnv, RoundaboutEnv):
     """The ego enters the roundabout from the south; traffic on the ring has priority.
 
     Ring lanes get priority 1 and the accesses 0, so that a policy can tell who has the right
-    of way. Ring traffic is :class:`~sim.scenarios.yielding.JunctionVehicle`: it keeps its
+    of way. Ring traffic is :class:`~sim.scenarios.yielding.RingVehicle`: it keeps its
     lane (no lane changes), brakes for whatever is on its path (also a car between a ring lane
     and an exit), does not give way to the entering ego, and a car leaving from the inner lane
     gives way to the outer lane's traffic before it crosses it.
@@ -91,7 +91,7 @@ class RoundaboutEntryEnv(ScenarioEnv, RoundaboutEnv):
             if self.np_random.uniform() < 0.15:
                 lane_index = (lane_index[0], lane_index[1], 0)
             speed = float(self.np_random.uniform(8.0, 10.0))
-            vehicle = JunctionVehicle.make_on_lane(self.road, lane_index, longitudinal, speed)
+            vehicle = RingVehicle.make_on_lane(self.road, lane_index, longitudinal, speed)
             vehicle.target_speed = RING_SPEED_LIMIT
             plan_route(vehicle, exits[int(self.np_random.integers(len(exits)))])
             vehicle.randomize_behavior()
@@ -100,7 +100,7 @@ class RoundaboutEntryEnv(ScenarioEnv, RoundaboutEnv):
             upstream += float(self.np_random.uniform(12.0, 28.0))
 
     def _on_simulation_step(self, dt: float) -> None:
-        def leaving(vehicle: JunctionVehicle) -> bool:
+        def leaving(vehicle: RingVehicle) -> bool:
             _from, _to, _ = vehicle.lane_index
             if not _to.endswith("r") or _from.endswith("r"):
                 return False

@@ -198,12 +198,20 @@ class Conflict:
 _CONFLICT_CACHE: dict[tuple, tuple[Conflict, ...]] = {}
 
 
+def _runs(indices: np.ndarray) -> list[np.ndarray]:
+    """Split sorted indices into runs of consecutive ones."""
+    if not len(indices):
+        return []
+    return np.split(indices, np.flatnonzero(np.diff(indices) > 1) + 1)
+
+
 def conflicts(path_a: LanePath, path_b: LanePath) -> tuple[Conflict, ...]:
     """Return the conflicts between two paths (cached by their lanes and lengths).
 
     A stretch where the centrelines come within :data:`CONFLICT_DISTANCE` is one conflict,
     capped at :data:`CONFLICT_LENGTH` on each path. A stretch that contains the start of
-    either path is a shared lane (one vehicle follows the other), not a conflict.
+    either path is a shared lane (one vehicle follows the other), not a conflict; a ring
+    path that passes its start again conflicts there as anywhere else.
     """
     key = (path_a.lanes, path_b.lanes, path_a.length, path_b.length)
     if key in _CONFLICT_CACHE:
@@ -212,14 +220,14 @@ def conflicts(path_a: LanePath, path_b: LanePath) -> tuple[Conflict, ...]:
     close = np.einsum("abk,abk->ab", delta, delta) < CONFLICT_DISTANCE**2
     rows = np.flatnonzero(close.any(axis=1))
     found: list[Conflict] = []
-    if len(rows):
-        runs = np.split(rows, np.flatnonzero(np.diff(rows) > 1) + 1)
-        for run in runs:
-            cols = np.flatnonzero(close[run].any(axis=0))
-            if run[0] == 0 or cols[0] == 0:
+    for run in _runs(rows):
+        # a ring path can pass its own start again: each stretch of the other path apart
+        for cols in _runs(np.flatnonzero(close[run].any(axis=0))):
+            sub = run[close[np.ix_(run, cols)].any(axis=1)]
+            if sub[0] == 0 or cols[0] == 0:
                 continue
-            a0, b0 = float(path_a.s[run[0]]), float(path_b.s[cols[0]])
-            a1 = min(float(path_a.s[run[-1]]), a0 + CONFLICT_LENGTH)
+            a0, b0 = float(path_a.s[sub[0]]), float(path_b.s[cols[0]])
+            a1 = min(float(path_a.s[sub[-1]]), a0 + CONFLICT_LENGTH)
             b1 = min(float(path_b.s[cols[-1]]), b0 + CONFLICT_LENGTH)
             found.append(Conflict(a0, a1, b0, b1))
     result = tuple(found)
@@ -334,6 +342,9 @@ class JunctionVehicle(TrafficVehicle):
     STOP_NODES: tuple[str, ...] = ()
     """Prefixes of the nodes where its path has stop lines (see :class:`LanePath`)."""
 
+    PATH_MARGIN: float = PATH_MARGIN
+    """Lateral margin beyond half its width within which a footprint is on its path [m]."""
+
     def __init__(self, road, position, heading: float = 0.0, speed: float = 0.0, **kwargs) -> None:
         super().__init__(road, position, heading, speed, **kwargs)
         self.enable_lane_change = False
@@ -446,7 +457,7 @@ class JunctionVehicle(TrafficVehicle):
         corners = footprints(others)
         s, lateral = path.project(corners.reshape(-1, 2), s_self - 1.0, s_self + LOOKAHEAD)
         s, lateral = s.reshape(-1, 5), lateral.reshape(-1, 5)
-        hits = (lateral < self.WIDTH / 2 + PATH_MARGIN) & (s > front_s - 0.5)
+        hits = (lateral < self.WIDTH / 2 + self.PATH_MARGIN) & (s > front_s - 0.5)
         rows = np.flatnonzero(hits.any(axis=1))
         if not len(rows):
             return math.inf
@@ -545,6 +556,17 @@ def _arrival_time(vehicle: Vehicle, distance: float) -> float:
     if vehicle.speed < 0.5:
         return START_DELAY + travel_time(distance, 0.0, ARRIVAL_ACCELERATION, top)
     return travel_time(distance, float(vehicle.speed), ARRIVAL_ACCELERATION, top)
+
+
+class RingVehicle(JunctionVehicle):
+    """A :class:`JunctionVehicle` for a roundabout's ring.
+
+    A ring lane joins its exit across a gap of several metres, which the path bridges with a
+    straight line that the steering does not follow exactly: a car in that gap is taken for an
+    obstacle within a wider margin (1 m; the other ring lane is 4 m away).
+    """
+
+    PATH_MARGIN = 1.0
 
 
 class IntersectionJunctionVehicle(JunctionVehicle, IntersectionIDMVehicle):
