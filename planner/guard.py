@@ -255,21 +255,47 @@ def guard_control(
     """
     if control.brake:
         return control, None
+    stop = Control(1, 0.0, control.steer)
+    found = _escaped_hit(
+        control, stop, actuation, actuation, agents, agent_mask, speed, config, model
+    )
+    if found is None:
+        return control, None
+    reason = (
+        f"guard: holding the control hits agent {found[1]} in {found[0] * config.dt:.1f} s; braking"
+    )
+    return stop, reason
+
+
+def _escaped_hit(
+    held: Control,
+    alternative: Control,
+    held_map: ActuationMap,
+    alternative_map: ActuationMap,
+    agents: np.ndarray,
+    agent_mask: np.ndarray,
+    speed: float,
+    config: GuardConfig,
+    model: KinematicBicycle,
+) -> tuple[int, int] | None:
+    """Return ``(step, agent)`` of the hit of holding ``held`` when ``alternative`` avoids it.
+
+    Both are held for ``config.steps`` through their actuation maps; ``None`` when ``held``
+    hits nobody, or ``alternative`` hits someone as soon or sooner.
+    """
     params = model.params
     mask = reachable(agents, agent_mask, speed, params, config)
     if not mask.any():
-        return control, None
-    go_states = hold_rollout(control, speed, config.steps, actuation, model, config.dt)
-    hit_go, agent = first_collision(go_states, agents, mask, params, config)
-    if hit_go is None:
-        return control, None
-    stop = Control(1, 0.0, control.steer)
-    stop_states = hold_rollout(stop, speed, config.steps, actuation, model, config.dt)
-    hit_stop, _ = first_collision(stop_states, agents, mask, params, config)
-    if hit_stop is not None and hit_stop <= hit_go:
-        return control, None
-    reason = f"guard: holding the control hits agent {agent} in {hit_go * config.dt:.1f} s; braking"
-    return Control(1, 0.0, control.steer), reason
+        return None
+    states = hold_rollout(held, speed, config.steps, held_map, model, config.dt)
+    hit, agent = first_collision(states, agents, mask, params, config)
+    if hit is None:
+        return None
+    states = hold_rollout(alternative, speed, config.steps, alternative_map, model, config.dt)
+    hit_alternative, _ = first_collision(states, agents, mask, params, config)
+    if hit_alternative is not None and hit_alternative <= hit:
+        return None
+    return hit, agent
 
 
 def emergency_brake(
@@ -306,23 +332,14 @@ def emergency_brake(
     if config.emergency_decel <= actuation.brake_decel:
         return None
     long = dataclasses.replace(config, horizon_s=config.emergency_horizon_s)
-    params = model.params
-    mask = reachable(agents, agent_mask, speed, params, long)
-    if not mask.any():
-        return None
     brake = Control(1, 0.0, control.steer)
-    soft = hold_rollout(brake, speed, long.steps, actuation, model, long.dt)
-    hit_soft, agent = first_collision(soft, agents, mask, params, long)
-    if hit_soft is None:
-        return None
-    hard_map = dataclasses.replace(actuation, brake_decel=config.emergency_decel)
-    hard = hold_rollout(brake, speed, long.steps, hard_map, model, long.dt)
-    hit_hard, _ = first_collision(hard, agents, mask, params, long)
-    if hit_hard is not None and hit_hard <= hit_soft:
+    hard = dataclasses.replace(actuation, brake_decel=config.emergency_decel)
+    found = _escaped_hit(brake, brake, actuation, hard, agents, agent_mask, speed, long, model)
+    if found is None:
         return None
     return (
-        f"emergency: a {actuation.brake_decel:g} m/s^2 brake hits agent {agent} in "
-        f"{hit_soft * long.dt:.1f} s; braking at {config.emergency_decel:g} m/s^2"
+        f"emergency: a {actuation.brake_decel:g} m/s^2 brake hits agent {found[1]} in "
+        f"{found[0] * long.dt:.1f} s; braking at {config.emergency_decel:g} m/s^2"
     )
 
 

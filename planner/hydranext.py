@@ -646,17 +646,10 @@ class HydraNeXtPolicy(ProposalSampling, LearnedPolicy):
         if self.config.guard is None:
             return record
         actuation, bicycle = default_models()
+        scene = (observation.agents, observation.agent_mask, speed, self.config.guard)
         start = time.perf_counter()
         try:
-            control, reason = guard_control(
-                record.control,
-                observation.agents,
-                observation.agent_mask,
-                speed,
-                self.config.guard,
-                actuation,
-                bicycle,
-            )
+            control, reason = guard_control(record.control, *scene, actuation, bicycle)
         except Exception as exc:  # noqa: BLE001 - the guard must never end an episode
             record.fallbacks.append(f"guard failed: {type(exc).__name__}: {exc}")
             return record
@@ -667,15 +660,7 @@ class HydraNeXtPolicy(ProposalSampling, LearnedPolicy):
             record.control = control
         start = time.perf_counter()
         try:
-            emergency = emergency_brake(
-                record.control,
-                observation.agents,
-                observation.agent_mask,
-                speed,
-                self.config.guard,
-                actuation,
-                bicycle,
-            )
+            emergency = emergency_brake(record.control, *scene, actuation, bicycle)
         except Exception as exc:  # noqa: BLE001 - keep the ordinary brake on a failure
             record.fallbacks.append(f"emergency check failed: {type(exc).__name__}: {exc}")
             emergency = None
