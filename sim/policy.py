@@ -52,7 +52,8 @@ class PolicyOutput:
         Physical command [m/s^2], [rad].
     info : dict
         Debug information (chosen proposal, solver status, fallbacks) for traces and plots.
-        A ``"fallback"`` key marks a step that used a fallback; it is recorded as an event.
+        A ``"fallback"`` key marks a step that used a fallback, a ``"guard"`` or ``"emergency"``
+        key one where a safety layer braked; each is recorded as an event of the trace.
     """
 
     control: Control | None = None

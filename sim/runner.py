@@ -21,6 +21,11 @@ POLICY_FREQUENCY = 10
 DT = 1.0 / POLICY_FREQUENCY
 
 
+EVENT_KEYS = ("fallback", "guard", "emergency")
+"""Keys of a policy's step ``info`` recorded as events of the episode trace (see
+:class:`sim.policy.PolicyOutput`)."""
+
+
 @dataclass
 class EpisodeResult:
     """A scored episode with its trace and optional video frames."""
@@ -141,10 +146,9 @@ class Episode:
         """
         step, core, amap = self.step, self.core, self.amap
         self.planning_ms.append(planning_ms)
-        if "fallback" in out.info:
-            self.events.append({"step": step, "fallback": out.info["fallback"]})
-        if "guard" in out.info:
-            self.events.append({"step": step, "guard": out.info["guard"]})
+        for key in EVENT_KEYS:
+            if key in out.info:
+                self.events.append({"step": step, key: out.info[key]})
         if self.injector is not None:
             out = self.injector.command(out, step)
             self.events.extend(self.injector.pop_events())

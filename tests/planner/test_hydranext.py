@@ -311,6 +311,29 @@ def test_guard_brake_is_applied_and_recorded(checkpoint, short_episodes, monkeyp
         HydraNeXtConfig(guard="yes")
 
 
+def test_emergency_brake_decelerates_at_the_limit_and_is_recorded(
+    checkpoint, short_episodes, monkeypatch
+):
+    """An emergency brake applies -5 m/s^2 (not the tuple's 4) and lands in the trace."""
+    import planner.hydranext as hn
+
+    torch.set_num_threads(1)
+    monkeypatch.setattr(hn, "guard_control", lambda c, *a: (Control(1, 0.0, c.steer), "guard: t"))
+    monkeypatch.setattr(hn, "emergency_brake", lambda *args: "emergency: test")
+    result = run_episode(
+        HydraNeXtPolicy(dataclasses.replace(PAPER, guard=GuardConfig()), checkpoint),
+        SCENARIO,
+        100_000,
+    )
+    speeds = result.trace.states[:, 3]
+    moving = speeds[:-1] > 1.0
+    assert moving.sum() >= 5
+    # highway-env integrates the commanded acceleration: 5 m/s^2 over 0.1 s is 0.5 m/s a step
+    np.testing.assert_allclose(np.diff(speeds)[moving], -0.5, atol=1e-6)
+    recorded = [e["emergency"] for e in result.trace.events if "emergency" in e]
+    assert recorded == ["emergency: test"] * len(result.trace.controls)
+
+
 def test_failing_guard_keeps_the_control_and_says_so(checkpoint, scene, monkeypatch):
     import planner.hydranext as hn
 
