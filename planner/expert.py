@@ -30,7 +30,7 @@ from dynamics import KinematicBicycle, VehicleParams
 from dynamics.bicycle import check_dt
 from planner.forecast import AgentForecast, forecast_agents
 from planner.junction import GapAcceptance, JunctionConfig
-from planner.local_path import LocalPath, RouteTables
+from planner.local_path import LocalPath, RouteTables, curve_speed_limit
 from sim.observation import LanePolylines, Observation
 from sim.policy import EpisodeContext, Policy, PolicyOutput
 
@@ -61,6 +61,12 @@ class ExpertConfig:
         line needs this deceleration, at the deceleration that stops them there [m/s^2].
     preview_s : float
         IDM aims at the lowest speed limit within this much time ahead [s].
+    curve_lateral_accel, curve_decel : float
+        On a curve IDM aims no faster than the speed that takes it at this lateral
+        acceleration, slowing towards it at no more than ``curve_decel``
+        (:func:`planner.local_path.curve_speed_limit`) [m/s^2]; 0: the lanes' limits only.
+        highway-env's steering gives at most 6 m/s^2 of lateral acceleration at speed; a left
+        turn of 13 m radius at the 10 m/s limit needs 7.7.
     collision_margin : float
         Added to every footprint circle radius [m].
     weights : tuple of float
@@ -70,6 +76,10 @@ class ExpertConfig:
     go_bonus : float
         Added to the score of the junction's "go" proposals (brisk, behind traffic going the
         route's way only) once the gap check has let the ego go.
+    stop_speed : float
+        A chosen proposal whose speed falls below this within the horizon is a stop (behind a
+        standing obstacle, or at a stop line): its first step's deceleration is applied
+        whenever the tracker's is milder [m/s].
     tracker : str
         Registered tracker that follows the chosen proposal.
     junction : JunctionConfig
@@ -88,12 +98,15 @@ class ExpertConfig:
     stop_decel: float = 4.0
     line_decel: float = 2.5
     preview_s: float = 3.0
+    curve_lateral_accel: float = 4.0
+    curve_decel: float = 1.5
     collision_margin: float = 0.25
     ttc_times: tuple[float, ...] = (0.5, 1.0)
     weights: tuple[float, float, float, float] = (5.0, 5.0, 2.0, 1.0)
     progress_carry_s: float = 2.0
     go_bonus: float = 0.1
     hysteresis: float = 0.03
+    stop_speed: float = 0.5
     tracker: str = "lqr"
     junction: JunctionConfig = field(default_factory=JunctionConfig)
 
@@ -195,6 +208,11 @@ class ExpertPolicy(Policy):
     def _route_tables(self, route) -> RouteTables:
         if self._tables is None or self._tables.route is not route:
             self._tables = RouteTables(route)
+            cfg = self.config
+            if cfg.curve_lateral_accel > 0.0:
+                self._tables.speed_limit = curve_speed_limit(
+                    self._tables, cfg.curve_lateral_accel, cfg.curve_decel
+                )
         return self._tables
 
     def _lane_cache(self, network) -> LanePolylines:
@@ -257,7 +275,7 @@ class ExpertPolicy(Policy):
         forecast = forecast_agents(road, ego, cfg.horizon_s, cfg.dt)
         # near a junction: give way (a stop line before it) unless going through is safe
         near_junction = self.junction.near(env, s0)
-        line = self.junction.update(env, route, s0, v0, cfg.dt)
+        line = self.junction.update(env, route, s0, v0, cfg.dt, tables=tables)
         self._near_junction = near_junction
         self._line = line
 
@@ -393,7 +411,7 @@ class ExpertPolicy(Policy):
         reference = np.concatenate([ref_xy, ref_yaw[..., None], v_hist[..., None]], axis=-1)
 
         rollout = self._track_batch(state, reference)
-        terms = self._score(rollout, s_hist, forecast, tables, window, s0, lat)
+        terms = self._score(rollout, s_hist, forecast, tables, window, s0, lat, line)
         w = cfg.weights
         weighted = (
             w[0] * terms["progress"]
@@ -516,7 +534,7 @@ class ExpertPolicy(Policy):
             out[:, k + 1] = x
         return out
 
-    def _score(self, rollout, s_hist, forecast: AgentForecast, route, window, s0, lat):
+    def _score(self, rollout, s_hist, forecast: AgentForecast, route, window, s0, lat, line=None):
         cfg = self.config
         p = self.params
         n, t1 = rollout.shape[0], rollout.shape[1]
@@ -585,6 +603,10 @@ class ExpertPolicy(Policy):
         # progress, plus the way the final speed carries on: a plan stuck behind a slow car
         # ends slow, one that has pulled out to pass ends fast
         progress = np.maximum(prog_s - s0 + cfg.progress_carry_s * rollout[:, -1, 3], 0.0)
+        if line is not None:
+            # before a stop line the proposals end at the line at best (a slow one only seems
+            # to get farther, by its final speed): what counts is how soon they get there
+            progress = np.maximum(np.minimum(s_hist, line).mean(axis=1) - s0, 0.0)
         safe = (terms["no_collision"] * terms["drivable"]) > 0
         best = progress[safe].max() if safe.any() else progress.max()
         terms["progress"] = np.clip(progress / max(best, 1.0), 0.0, 1.0)
@@ -619,10 +641,11 @@ class ExpertPolicy(Policy):
             # the zone on time): track the reference acceleration too
             self.tracker.acceleration_feedforward = self._feedforward or self._near_junction
         out = self.tracker.track(state, ReferenceTrajectory.from_states(times, ref))
-        if self._line is not None and out.control is None:
+        stops = self._line is not None or float(ref[:, 3].min()) < self.config.stop_speed
+        if stops and out.control is None:
             # the speed tracker aims one horizon ahead, which under-brakes a stop a few metres
-            # away (and the binary brake turns a moderate request into coasting): brake as
-            # planned for the first step
+            # away (at a stop line, behind a cone or a stopped car; and the binary brake turns
+            # a moderate request into coasting): brake as planned for the first step
             planned = float(ref[1, 3] - ref[0, 3]) / self.config.dt
             if planned < out.accel:
                 out = replace(out, accel=planned)

@@ -22,9 +22,11 @@ The answer drives three states:
 - ``"committed"``: it went and is too close to stop comfortably, or is in the zone: it never
   stops at the line again before it has left the zone.
 
-After waiting (stopped before the zone) for ``patience_s``, it goes at the first chance the
-copy says is collision-free, whatever the priority vehicles do: in dense priority traffic an
-acceptable gap may never come, and waiting until the time limit helps no one.
+After waiting (stopped before the zone) for ``relax_s``, the check narrows its margins
+(``relax_scale``): in dense priority traffic the full ones may leave no gap at all.
+``patience_s`` (off by default) lets it go after that long whatever the priority vehicles
+do, at the first chance the copy says is collision-free; that is a failure to give way
+whenever a priority vehicle then brakes hard.
 """
 
 from __future__ import annotations
@@ -55,11 +57,15 @@ class JunctionConfig:
     reach_margin, band_margin, decel_margin : float
         Added to ``reach`` and ``band``, subtracted from ``yield_decel``.
     keep_scale : float
-        Factor on the margins while the ego goes (hysteresis); 0: once going, only a
-        predicted collision stops it again.
+        Factor on the margins while the ego goes (hysteresis): a going ego that can still stop
+        comfortably stops again only for a priority vehicle that the copy says would brake
+        for it about as hard as the infraction test counts (a vehicle that came into view
+        since the first check, say); 0: only for a predicted collision.
     accel : float
         Maximum acceleration of the go profile [m/s^2] (IDM towards the speed limit); the
         expert uses it too near the zone, so that it clears the zone as the check assumed.
+        Below nuPlan's comfort bound (2.4) by the expert's tracking overshoot: a go proposal
+        that breaks the comfort term loses to slower ones in the middle of the junction.
     horizon_s, dt : float
         Longest look-ahead of the check, and its step [s].
     check_every : int
@@ -67,12 +73,20 @@ class JunctionConfig:
     decide_distance : float
         The checks start this far before the zone entry [m].
     stop_margin : float
-        The stop line lies this far before the zone entry [m].
+        The stop line lies this far before the zone entry [m]. Far enough that the ego, going
+        from the line, is no longer slow where the route forks at the zone entry: a slow ego
+        whose heading still points straight on there is on the straight-on lane for highway-env
+        (the closest lane by position and heading), which a second of counts as a route
+        deviation.
     commit_decel : float
         A going ego that would need more than this to stop before the zone commits [m/s^2].
     max_stop_decel : float
         A ``"stop"`` answer gives a stop line only if the ego can stop before the zone within
         this deceleration; otherwise it commits [m/s^2].
+    relax_s, relax_scale : float
+        Waiting time after which the check scales its margins by ``relax_scale`` (0: it lets
+        the ego go as soon as no priority vehicle would brake for it as hard as the infraction
+        test counts) [s]; negative: never.
     patience_s : float
         Waiting time after which the priority vehicles' braking no longer vetoes going [s];
         negative: never.
@@ -87,16 +101,18 @@ class JunctionConfig:
     reach_margin: float = 3.0
     band_margin: float = 0.5
     decel_margin: float = 0.5
-    keep_scale: float = 0.0
-    accel: float = 2.4
+    keep_scale: float = 0.01
+    accel: float = 2.2
     horizon_s: float = 8.0
     dt: float = 0.1
     check_every: int = 5
     decide_distance: float = 25.0
-    stop_margin: float = 1.0
+    stop_margin: float = 2.5
     commit_decel: float = 3.0
     max_stop_decel: float = 4.0
-    patience_s: float = 8.0
+    relax_s: float = 3.0
+    relax_scale: float = 0.5
+    patience_s: float = -1.0
     radius: float = 120.0
 
 
@@ -114,6 +130,7 @@ def simulate_go(
     config: JunctionConfig,
     scale: float = 1.0,
     yielding: bool = True,
+    tables: RouteTables | None = None,
 ) -> str | None:
     """Drive through the conflict zone in a copy of the road; return what went wrong, if any.
 
@@ -135,6 +152,9 @@ def simulate_go(
         Factor on the margins.
     yielding : bool
         If false, only collisions count.
+    tables : RouteTables, optional
+        The route's tables, whose speed limits the ego aims at (the expert's, with its curve
+        speeds); the route's own by default.
 
     Returns
     -------
@@ -160,7 +180,7 @@ def simulate_go(
     threshold = cfg.yield_decel - scale * cfg.decel_margin
     wheelbase = float(getattr(ego, "LENGTH", 5.0))
     dt = cfg.dt
-    tables = RouteTables(route)
+    tables = tables if tables is not None else RouteTables(route)
     s, v = float(s0), max(float(v0), 0.0)
     prev = {id(o): float(o.speed) for o in road.vehicles}
     for _ in range(round(cfg.horizon_s / dt)):
@@ -243,7 +263,9 @@ class GapAcceptance:
             return False
         return zone[0] - self.config.decide_distance <= s0 <= zone[1]
 
-    def update(self, env, route, s0: float, v0: float, dt: float) -> float | None:
+    def update(
+        self, env, route, s0: float, v0: float, dt: float, tables: RouteTables | None = None
+    ) -> float | None:
         """Decide for this step; return the arc length the ego's centre must stop at, if any.
 
         Parameters
@@ -256,6 +278,8 @@ class GapAcceptance:
             The ego's route arc length [m] and speed [m/s].
         dt : float
             Policy period [s].
+        tables : RouteTables, optional
+            The route's tables for the check (:func:`simulate_go`).
 
         Returns
         -------
@@ -287,11 +311,16 @@ class GapAcceptance:
         if due:
             self._since_check = 0
             patient = cfg.patience_s < 0 or self.waited <= cfg.patience_s
-            # once going, only a collision stops it again: the copy's traffic is not the real
-            # one to the letter, and stopping half-way costs more than a tight gap
+            # once going, only a collision or a clear failure to give way stops it again: the
+            # copy's traffic is not the real one to the letter, and stopping half-way costs
+            # more than a tight gap
             yielding = patient and (self.state != "go" or cfg.keep_scale > 0.0)
             scale = cfg.keep_scale if self.state == "go" else 1.0
-            self.reason = simulate_go(env, route, s0, v0, cfg, scale, yielding=yielding)
+            if self.state == "stop" and 0.0 <= cfg.relax_s < self.waited:
+                scale = cfg.relax_scale
+            self.reason = simulate_go(
+                env, route, s0, v0, cfg, scale, yielding=yielding, tables=tables
+            )
             go = self.reason is None
             if go or needed > cfg.max_stop_decel:
                 self.state = "committed" if needed > cfg.commit_decel else "go"

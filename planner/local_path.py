@@ -205,3 +205,53 @@ class RouteTables:
         if span.size == 0 or not (span == span[0]).all():
             return None
         return float(span[0])
+
+
+def curve_speed_limit(
+    tables: RouteTables, lateral_accel: float, decel: float, window: float = 20.0
+) -> np.ndarray:
+    """Speed limit of each route sample with the curves taken at ``lateral_accel``.
+
+    The curvature is the heading change over ``window`` metres centred on the sample (a kink
+    where two lanes join, or a short S-bend such as a roundabout entry, does not count as a
+    tight curve); a curve's speed
+    ``sqrt(lateral_accel / curvature)`` is brought forward so that reaching it from the samples
+    before it needs no more than ``decel``. Speeds are rounded down to 0.25 m/s, and a sample
+    on a straight keeps the lane's limit.
+
+    Parameters
+    ----------
+    tables : RouteTables
+        The route's samples.
+    lateral_accel, decel : float
+        Lateral acceleration in curves and deceleration towards them [m/s^2], both positive.
+    window : float
+        Length over which the heading change is measured [m].
+
+    Returns
+    -------
+    ndarray, shape (S,)
+        The speed limit per sample, at most the lane's [m/s].
+    """
+    if not (lateral_accel > 0.0 and decel > 0.0 and window > 0.0):
+        raise ValueError(
+            f"lateral_accel, decel and window must be positive, got {lateral_accel!r}, "
+            f"{decel!r}, {window!r}"
+        )
+    s = tables.s
+    ahead = np.interp(s + 0.5 * window, s, tables.heading)
+    behind = np.interp(s - 0.5 * window, s, tables.heading)
+    span = np.minimum(s + 0.5 * window, s[-1]) - np.maximum(s - 0.5 * window, s[0])
+    curvature = np.abs(ahead - behind) / np.maximum(span, 1e-6)
+    with np.errstate(divide="ignore"):
+        curve = np.where(curvature > 1e-9, np.sqrt(lateral_accel / curvature), np.inf)
+    limit = np.minimum(tables.speed_limit.astype(float), curve)
+    # backwards: no faster than what can still slow to every later sample's limit
+    v2 = limit * limit
+    ds = np.diff(s)
+    for i in range(s.size - 2, -1, -1):
+        reach = v2[i + 1] + 2.0 * decel * ds[i]
+        if reach < v2[i]:
+            v2[i] = reach
+    slowed = np.floor(4.0 * np.sqrt(v2)) / 4.0
+    return np.where(slowed < tables.speed_limit, slowed, tables.speed_limit)
