@@ -58,16 +58,22 @@ class OvertakeRoadworksEnv(StraightRoadScenario):
     GOAL_X = 330.0
     CONE_SPACING = 5.0
     CONE_SIZE = 0.6
+    NEIGHBOUR_MARGIN = 1.0
 
     def _make_vehicles(self) -> None:
         self.add_ego_at(40.0, uniform(self, 19.0, 22.0))
         start = uniform(self, 170.0, 210.0)
         lane_index, longitudinal = self.lane_at(self.ROUTE_LANE, start)
         lane = self.road.network.get_lane(lane_index)
-        # a taper from the lane's right edge to its left one, then a closed stretch
-        width = float(lane.width_at(longitudinal))
+        # a taper from the lane's right edge towards its left one, then a closed stretch. No
+        # cone centre comes within NEIGHBOUR_MARGIN of the next lane: highway-env's
+        # Road.neighbour_vehicles counts an object up to 1 m beyond a lane's edge as on that
+        # lane, and the next lane's traffic would stop behind the cone for good.
+        half = 0.5 * float(lane.width_at(longitudinal))
+        right = half - 0.5 * self.CONE_SIZE
+        left = -(half - self.NEIGHBOUR_MARGIN - 0.1)
         for k in range(7):
-            offset = 0.5 * width - k * width / 3.0 if k < 4 else -0.5 * width + 0.5 * self.CONE_SIZE
+            offset = right + (left - right) * min(k, 3) / 3.0
             self._cone(lane, longitudinal + k * self.CONE_SPACING, offset)
         self.add_stream(0, uniform(self, -100.0, -40.0), 330.0, (40.0, 90.0), (20.0, 24.0))
 

@@ -385,3 +385,21 @@ def test_route_completion_starts_at_zero_where_the_ego_starts():
     assert env.unwrapped.start_route_s > 0.0  # the ego starts along the route's first lane
     assert info["route_completion"] == 0.0
     env.close()
+
+
+def test_roadworks_cones_close_the_ego_lane_only():
+    """highway-env takes an object up to 1 m past a lane's edge for one on that lane."""
+    env = make_env("hydranext/overtake-roadworks-v0")
+    env.reset(seed=0)
+    road = env.unwrapped.road
+    cones = [o for o in road.objects if type(o).__name__ == "Obstacle"]
+    assert len(cones) == 7
+    for cone in cones:
+        own = road.network.get_closest_lane_index(cone.position)
+        left = (own[0], own[1], own[2] - 1)
+        assert not road.network.get_lane(left).on_lane(cone.position, margin=1)
+    # the last cone leaves less than the ego's width between it and the lane line
+    lane = road.network.get_lane(road.network.get_closest_lane_index(cones[-1].position))
+    _, lateral = lane.local_coordinates(cones[-1].position)
+    assert lateral + 0.5 * lane.width_at(0) - 0.3 < 2.0
+    env.close()
