@@ -3,6 +3,8 @@
 - ``hydranext survey traffic --scenarios give_way,traffic_signs --seeds A-B [--json PATH]``
   (:func:`traffic_survey`) parks the ego at its start and counts the episodes in which two
   other vehicles collide: an episode the traffic ruins on its own says nothing about a planner.
+  It also counts the episodes in which a traffic vehicle stands still for more than 8 s (a
+  deadlock, or a long wait for a gap in priority traffic).
 - ``hydranext survey outcomes`` (:func:`survey`) prints, per scenario, how often the IDM ego and
   the constant-speed follower arrive, crash or time out, and the env's steps per second with a
   zero action.
