@@ -177,9 +177,14 @@ class InfractionMonitor:
         if route is None or self.offroute:
             return
         roads = {tuple(index[:2]) for index in route.lane_indices}
-        self.on_route = ego.lane_index is not None and tuple(ego.lane_index[:2]) in roads
+        s, lateral = route.project(ego.position)
+        # highway-env's closest lane weighs the heading: just past a fork a slow ego whose
+        # heading lags sits on the route's lane and is still given the other branch. Inside
+        # the route lane's own width it is on the route whatever lane highway-env names.
+        inside = abs(float(lateral)) <= 0.5 * float(route.width_at(s))
+        on_road = ego.lane_index is not None and tuple(ego.lane_index[:2]) in roads
+        self.on_route = inside or on_road
         self._off_route_time = 0.0 if self.on_route else self._off_route_time + self.dt
-        _, lateral = route.project(ego.position)
         far = abs(float(lateral)) > self.route_deviation_m
         if far or self._off_route_time >= self.off_route_time_s - 1e-9:
             self.offroute = True

@@ -144,3 +144,33 @@ def test_a_standing_ego_hit_from_behind_is_not_at_fault():
     crash = [i for i in result.metrics.infractions if i["kind"] == "collision_vehicle"]
     assert crash and crash[0]["at_fault"] is False
     assert result.metrics.penalty <= PENALTIES["collision_vehicle"]
+
+
+def test_an_ego_inside_the_route_lane_is_on_the_route_whatever_lane_highway_env_names():
+    """Past a fork highway-env's closest lane (it weighs the heading) may name the other branch
+    for a slow ego on the route's lane; inside the route lane's width it is on the route."""
+    from types import SimpleNamespace
+
+    from sim.infractions import InfractionMonitor
+    from sim.scenarios import make_env
+
+    env = make_env("hydranext/giveway-left-turn-v0")
+    env.reset(seed=0)
+    base = env.unwrapped
+    route = base.route
+    roads = {tuple(index[:2]) for index in route.lane_indices}
+    other = next(index for index in base.road.network.lanes_dict() if tuple(index[:2]) not in roads)
+    s = 0.5 * route.length
+    on_lane = SimpleNamespace(position=route.position_at(s), lane_index=other)
+    monitor = InfractionMonitor(base.scenario_spec, 0.1)
+    for k in range(20):  # 2 s on the route's centreline, named on another road
+        monitor._check_route(base, on_lane, 0.1 * k)
+    assert monitor.on_route and not monitor.offroute
+    # 5 m to the side of the route, on another road: off the route, and a deviation after 1 s
+    heading = float(route.heading_at(s))
+    side = 5.0 * np.array([-math.sin(heading), math.cos(heading)])
+    beside = SimpleNamespace(position=route.position_at(s) + side, lane_index=other)
+    for k in range(11):
+        monitor._check_route(base, beside, 0.1 * k)
+    assert not monitor.on_route and monitor.offroute
+    env.close()
