@@ -225,14 +225,29 @@ class InfractionMonitor:
             decel = (self._prev_speeds[id(v)] - float(v.speed)) / self.dt
             if decel <= self.yield_decel:
                 continue
-            offset = ego.position - v.position
-            c, s = math.cos(v.heading), math.sin(v.heading)
-            ahead = c * offset[0] + s * offset[1]
-            side = -s * offset[0] + c * offset[1]
-            if 0.0 < ahead < 25.0 and abs(side) < 3.5:
-                self._yield_recorded = True
-                self._add("failure_to_yield", time, f"priority vehicle braked {decel:.1f} m/s^2")
-                return
+            ahead, side = _in_frame_of(v, ego.position)
+            if not (0.0 < ahead < 25.0 and abs(side) < 3.5):
+                continue
+            # braking for a nearer car in its way is not braking for the ego
+            if any(
+                0.0 < a < ahead and abs(d) < 3.5
+                for a, d in (
+                    _in_frame_of(v, other.position)
+                    for other in env.road.vehicles
+                    if other is not v and other is not ego
+                )
+            ):
+                continue
+            self._yield_recorded = True
+            self._add("failure_to_yield", time, f"priority vehicle braked {decel:.1f} m/s^2")
+            return
+
+
+def _in_frame_of(vehicle, position: np.ndarray) -> tuple[float, float]:
+    """Return ``position`` ahead of and to the left of ``vehicle`` in its heading frame [m]."""
+    offset = np.asarray(position, dtype=float) - vehicle.position
+    c, s = math.cos(vehicle.heading), math.sin(vehicle.heading)
+    return float(c * offset[0] + s * offset[1]), float(-s * offset[0] + c * offset[1])
 
 
 def _collided_with(road, ego, ego_speed: float) -> tuple[str, str, bool]:

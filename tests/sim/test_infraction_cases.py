@@ -174,3 +174,31 @@ def test_an_ego_inside_the_route_lane_is_on_the_route_whatever_lane_highway_env_
         monitor._check_route(base, beside, 0.1 * k)
     assert not monitor.on_route and monitor.offroute
     env.close()
+
+
+def test_failure_to_yield_is_braking_for_the_ego_not_for_a_nearer_car():
+    """A priority car that brakes hard with the ego 15 m ahead of it fails the ego to yield,
+    unless another car sits between them in its way (it brakes for that one)."""
+    from types import SimpleNamespace
+
+    from sim.infractions import InfractionMonitor
+    from sim.scenarios import SCENARIOS
+
+    def car(x, speed):
+        return SimpleNamespace(position=np.array([x, 0.0]), heading=0.0, speed=speed)
+
+    def check(vehicles, priority):
+        ego = vehicles[0]
+        env = SimpleNamespace(
+            conflict_zone_s=(0.0, 100.0), route=None, road=SimpleNamespace(vehicles=vehicles)
+        )
+        monitor = InfractionMonitor(SCENARIOS["hydranext/signs-yield-v0"], 0.1)
+        monitor._prev_speeds = {id(v): v.speed for v in vehicles}
+        priority.speed -= 0.5  # 5 m/s^2 over the step
+        monitor._check_yield(env, ego, 50.0, 1.0)
+        return [i.kind for i in monitor.infractions]
+
+    priority = car(0.0, 10.0)
+    assert check([car(15.0, 2.0), priority], priority) == ["failure_to_yield"]
+    priority = car(0.0, 10.0)
+    assert check([car(15.0, 2.0), priority, car(6.0, 3.0)], priority) == []
