@@ -67,6 +67,29 @@ def validate_frequencies(simulation_frequency: object, policy_frequency: object)
         )
 
 
+def reject_unknown_keys(env_id: str, config: dict, known) -> None:
+    """Raise ``ValueError`` naming the keys of ``config`` not in ``known`` (and the valid ones)."""
+    unknown = sorted(set(config) - set(known))
+    if unknown:
+        raise ValueError(f"unknown config keys {unknown} for {env_id}; valid keys: {sorted(known)}")
+
+
+def validate_harness_config(env_id: str, config: dict) -> None:
+    """Check the frequencies (:func:`validate_frequencies`) and the continuous action.
+
+    Raises
+    ------
+    ValueError
+        Naming the offending values.
+    """
+    validate_frequencies(config["simulation_frequency"], config["policy_frequency"])
+    if config["action"].get("type") != "ContinuousAction":
+        raise ValueError(
+            f"the harness drives a continuous ego; action type must be 'ContinuousAction' for "
+            f"{env_id}, got {config['action'].get('type')!r}"
+        )
+
+
 class EgoRouteObservation(ObservationType):
     """A cheap observation: ``[x, y, heading, speed, route_s, route_lateral]`` of the ego.
 
@@ -165,19 +188,9 @@ class ScenarioEnv(AbstractEnv):
     def configure(self, config: dict | None) -> None:
         """Update the configuration, rejecting unknown keys and invalid frequencies."""
         if config:
-            unknown = sorted(set(config) - set(self.config))
-            if unknown:
-                raise ValueError(
-                    f"unknown config keys {unknown} for {self.SCENARIO_ID}; valid keys: "
-                    f"{sorted(self.config)}"
-                )
+            reject_unknown_keys(self.SCENARIO_ID, config, self.config)
         super().configure(config)
-        validate_frequencies(self.config["simulation_frequency"], self.config["policy_frequency"])
-        if self.config["action"].get("type") != "ContinuousAction":
-            raise ValueError(
-                f"scenarios drive a continuous ego; action type must be 'ContinuousAction', "
-                f"got {self.config['action'].get('type')!r}"
-            )
+        validate_harness_config(self.SCENARIO_ID, self.config)
         limit = self.config["time_limit_s"]
         if not (isinstance(limit, (int, float)) and math.isfinite(limit) and limit > 0):
             raise ValueError(f"time_limit_s must be a positive number, got {limit!r}")

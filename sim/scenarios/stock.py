@@ -40,7 +40,7 @@ from highway_env.envs.common.action import ContinuousAction
 from highway_env.vehicle.controller import MDPVehicle
 
 from sim.route import LaneIndex, Route
-from sim.scenarios.base import validate_frequencies
+from sim.scenarios.base import reject_unknown_keys, validate_harness_config
 from sim.scenarios.spec import ScenarioSpec
 from sim.scenarios.stock_ids import DEFAULT_TIME_LIMIT_S, GROUPS, check_supported, family
 from sim.scenarios.vehicles import EgoVehicle
@@ -140,19 +140,9 @@ class StockAdapter:
     def configure(self, config: dict | None) -> None:
         """Update the configuration, rejecting unknown keys and invalid frequencies."""
         if config:
-            unknown = sorted(set(config) - set(self.config) - {"time_limit_s"})
-            if unknown:
-                raise ValueError(
-                    f"unknown config keys {unknown} for {self.STOCK_ID}; valid keys: "
-                    f"{sorted(self.config)}"
-                )
+            reject_unknown_keys(self.STOCK_ID, config, {*self.config, "time_limit_s"})
         super().configure(config)
-        validate_frequencies(self.config["simulation_frequency"], self.config["policy_frequency"])
-        if self.config["action"].get("type") != "ContinuousAction":
-            raise ValueError(
-                f"the harness drives a continuous ego; set action type 'ContinuousAction' for "
-                f"{self.STOCK_ID}, got {self.config['action'].get('type')!r}"
-            )
+        validate_harness_config(self.STOCK_ID, self.config)
 
     def define_spaces(self) -> None:
         """Create the spaces; the continuous action creates the project's ego."""
