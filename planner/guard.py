@@ -346,11 +346,10 @@ def emergency_brake(
 def emergency_accel(speed: float, config: GuardConfig, actuation: ActuationMap) -> float:
     """Return the acceleration of the emergency brake at ``speed`` [m/s^2].
 
-    ``-emergency_decel``, faded to zero near standstill as the actuation map fades its brake,
-    within the vehicle's acceleration limit.
+    The actuation map's full brake with ``brake_decel = emergency_decel``: faded to zero near
+    standstill and within the vehicle's acceleration limit, as every brake is.
     """
     if config.emergency_decel is None:
         raise ValueError("the emergency brake is off (emergency_decel is None)")
-    fade = min(max(speed / actuation.stop_speed, -1.0), 1.0)
-    limit = actuation.vehicle.max_accel
-    return min(max(-config.emergency_decel * fade, -limit), limit)
+    hard = dataclasses.replace(actuation, brake_decel=config.emergency_decel)
+    return float(hard.to_physical(np.array([1.0, 0.0, 0.0]), speed)[0])
