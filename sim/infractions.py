@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 
+from dynamics.frames import world_to_ego
 from sim.metrics import Infraction
 
 
@@ -225,29 +226,18 @@ class InfractionMonitor:
             decel = (self._prev_speeds[id(v)] - float(v.speed)) / self.dt
             if decel <= self.yield_decel:
                 continue
-            ahead, side = _in_frame_of(v, ego.position)
+            others = [o.position for o in env.road.vehicles if o is not v and o is not ego]
+            local = world_to_ego(np.array([ego.position, *others]), (*v.position, v.heading))
+            ahead, side = local[0]
             if not (0.0 < ahead < 25.0 and abs(side) < 3.5):
                 continue
             # braking for a nearer car in its way is not braking for the ego
-            if any(
-                0.0 < a < ahead and abs(d) < 3.5
-                for a, d in (
-                    _in_frame_of(v, other.position)
-                    for other in env.road.vehicles
-                    if other is not v and other is not ego
-                )
-            ):
+            between = (local[1:, 0] > 0.0) & (local[1:, 0] < ahead) & (np.abs(local[1:, 1]) < 3.5)
+            if between.any():
                 continue
             self._yield_recorded = True
             self._add("failure_to_yield", time, f"priority vehicle braked {decel:.1f} m/s^2")
             return
-
-
-def _in_frame_of(vehicle, position: np.ndarray) -> tuple[float, float]:
-    """Return ``position`` ahead of and to the left of ``vehicle`` in its heading frame [m]."""
-    offset = np.asarray(position, dtype=float) - vehicle.position
-    c, s = math.cos(vehicle.heading), math.sin(vehicle.heading)
-    return float(c * offset[0] + s * offset[1]), float(-s * offset[0] + c * offset[1])
 
 
 def _collided_with(road, ego, ego_speed: float) -> tuple[str, str, bool]:
@@ -268,9 +258,7 @@ def _collided_with(road, ego, ego_speed: float) -> tuple[str, str, bool]:
         return float(np.hypot(*(item[0].position - ego.position)))
 
     other, static = min(crashed, key=distance)
-    c, s = math.cos(ego.heading), math.sin(ego.heading)
-    offset = other.position - ego.position
-    behind = c * offset[0] + s * offset[1] < 0.0
+    behind = world_to_ego(other.position, (*ego.position, ego.heading))[0] < 0.0
     closing = float(other.speed) * math.cos(other.heading - ego.heading) > float(ego.speed)
     at_fault = ego_speed >= 0.5 and not (not static and behind and closing)
     kind = "collision_static" if static else "collision_vehicle"
