@@ -21,7 +21,10 @@ ACCESS_SPEED_LIMIT = 12.0
 
 
 class LeftTurnEnv(IntersectionScenario):
-    """The ego turns left from the priority road across oncoming priority traffic."""
+    """The ego turns left from the priority road across oncoming priority traffic.
+
+    The oncoming stream leaves one gap (:meth:`IntersectionScenario.gap_window`).
+    """
 
     SCENARIO_ID = "hydranext/giveway-left-turn-v0"
     EGO_APPROACH = 3
@@ -29,7 +32,8 @@ class LeftTurnEnv(IntersectionScenario):
 
     def _traffic(self) -> list[Arrival]:
         until = self.config["time_limit_s"]
-        oncoming = self.stream(1, (3, 0), (0.75, 0.25), (40.0, 70.0), (2.0, 5.0), until)
+        gap = self.gap_window()
+        oncoming = self.stream(1, (3, 0), (0.75, 0.25), (40.0, 70.0), (2.0, 5.0), until, gap)
         minor = [Arrival(0.0, 2, 0, float(self.np_random.uniform(20.0, 60.0)), 8.0)]
         return [*oncoming, *minor]
 

@@ -25,6 +25,9 @@ from sim.scenarios.base import ScenarioEnv
 from sim.scenarios.vehicles import plan_route
 from sim.scenarios.yielding import IntersectionJunctionVehicle, LanePath, setup
 
+APPROACH_LENGTH = 100.0
+"""Length of an approach lane of ``IntersectionEnv`` (its ``access_length``) [m]."""
+
 
 @dataclass(frozen=True)
 class Arrival:
@@ -62,11 +65,14 @@ class IntersectionScenario(ScenarioEnv, IntersectionEnv):
     EGO_DESTINATION: ClassVar[int] = 2
     GOAL_INTO_EXIT: ClassVar[float] = 25.0
     SPAWN_CLEARANCE: ClassVar[float] = 15.0
+    GAP_START_S: ClassVar[tuple[float, float]] = (8.0, 12.0)
+    GAP_LENGTH_S: ClassVar[tuple[float, float]] = (8.0, 10.0)
 
     def __init__(self, config: dict | None = None, render_mode: str | None = None) -> None:
         self.arrivals: list[Arrival] = []
         self.spawned: list[Arrival] = []
         self._next_arrival = 0
+        self.priority_gap: tuple[float, float] | None = None
         super().__init__(config=config, render_mode=render_mode)
 
     @classmethod
@@ -141,6 +147,25 @@ class IntersectionScenario(ScenarioEnv, IntersectionEnv):
         ]
         self._spawn_due()
 
+    def gap_window(self) -> tuple[float, float]:
+        """Draw when the priority streams leave the ego a gap, and for how long.
+
+        Without one, streams of 2-6 s headways rarely leave the 5-6 s that crossing or turning
+        from a standstill takes, and a careful driver waited until the time limit (most of the
+        expert's junction failures were such timeouts). The window opens after the first
+        vehicles of every stream have reached the junction (they are within 75 m at t = 0), so
+        the ego still has to give way to them.
+
+        Returns
+        -------
+        (float, float)
+            Start and end of the window in junction time (see :meth:`stream`) [s], also kept
+            as ``priority_gap``.
+        """
+        start = float(self.np_random.uniform(*self.GAP_START_S))
+        self.priority_gap = (start, start + float(self.np_random.uniform(*self.GAP_LENGTH_S)))
+        return self.priority_gap
+
     def stream(
         self,
         approach: int,
@@ -149,6 +174,7 @@ class IntersectionScenario(ScenarioEnv, IntersectionEnv):
         first: tuple[float, float],
         headway: tuple[float, float],
         until: float,
+        gap: tuple[float, float] | None = None,
     ) -> list[Arrival]:
         """Draw a stream of arrivals on one approach: one near the junction, then more.
 
@@ -166,6 +192,9 @@ class IntersectionScenario(ScenarioEnv, IntersectionEnv):
             ``longitudinal = 5``.
         until : float
             No arrival after this time [s].
+        gap : (float, float), optional
+            No vehicle of the stream reaches the junction within this window of junction time
+            (when it would reach the end of its approach at 8 m/s) [s].
 
         Returns
         -------
@@ -179,6 +208,10 @@ class IntersectionScenario(ScenarioEnv, IntersectionEnv):
         def speed() -> float:
             return float(8.0 + self.np_random.normal() * 0.5)
 
+        def outside_gap(arrival: Arrival) -> bool:
+            at_junction = arrival.time + (APPROACH_LENGTH - arrival.longitudinal) / 8.0
+            return gap is None or not gap[0] <= at_junction <= gap[1]
+
         arrivals = []
         longitudinal = float(self.np_random.uniform(*first))
         while longitudinal >= 5.0:
@@ -188,4 +221,4 @@ class IntersectionScenario(ScenarioEnv, IntersectionEnv):
         while time <= until:
             arrivals.append(Arrival(time, approach, pick(), 5.0, speed()))
             time += float(self.np_random.uniform(*headway))
-        return arrivals
+        return [arrival for arrival in arrivals if outside_gap(arrival)]

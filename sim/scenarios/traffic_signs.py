@@ -30,7 +30,10 @@ class SpeedZoneEnv(StraightRoadScenario):
 
 
 class YieldJunctionEnv(IntersectionScenario):
-    """The ego crosses the priority road from the minor road and must give way both ways."""
+    """The ego crosses the priority road from the minor road and must give way both ways.
+
+    Both priority streams leave one common gap (:meth:`IntersectionScenario.gap_window`).
+    """
 
     SCENARIO_ID = "hydranext/signs-yield-v0"
     EGO_APPROACH = 0
@@ -38,7 +41,8 @@ class YieldJunctionEnv(IntersectionScenario):
 
     def _traffic(self) -> list[Arrival]:
         until = self.config["time_limit_s"]
+        gap = self.gap_window()  # one window for both directions: the ego crosses both
         return [
-            *self.stream(1, (3, 0, 2), (0.8, 0.1, 0.1), (50.0, 75.0), (2.5, 6.0), until),
-            *self.stream(3, (1, 2, 0), (0.8, 0.1, 0.1), (50.0, 75.0), (2.5, 6.0), until),
+            *self.stream(1, (3, 0, 2), (0.8, 0.1, 0.1), (50.0, 75.0), (2.5, 6.0), until, gap),
+            *self.stream(3, (1, 2, 0), (0.8, 0.1, 0.1), (50.0, 75.0), (2.5, 6.0), until, gap),
         ]

@@ -121,3 +121,30 @@ def test_junction_traffic_is_junction_vehicles():
         assert traffic and all(isinstance(v, JunctionVehicle) for v in traffic)
         assert isinstance(core.ego.path, LanePath)
         env.close()
+
+
+@pytest.mark.parametrize(
+    ("scenario_id", "priority_approaches"),
+    [("hydranext/giveway-left-turn-v0", (1,)), ("hydranext/signs-yield-v0", (1, 3))],
+)
+def test_priority_streams_leave_one_gap_after_their_first_vehicles(
+    scenario_id: str, priority_approaches: tuple[int, ...]
+) -> None:
+    """No priority vehicle reaches the junction inside the drawn window, and every stream
+    has one that reaches it before the window, so the ego has to give way first."""
+    env = make_env(scenario_id)
+    for seed in range(6):
+        env.reset(seed=seed)
+        core = env.unwrapped
+        start, end = core.priority_gap
+        assert 8.0 <= start <= 12.0 and 8.0 <= end - start <= 10.0
+        for approach in priority_approaches:
+            times = [
+                a.time + (100.0 - a.longitudinal) / 8.0
+                for a in core.arrivals
+                if a.approach == approach
+            ]
+            assert not any(start <= t <= end for t in times), (seed, approach)
+            assert min(times) < start, (seed, approach)
+            assert max(times) > end, (seed, approach)  # the stream resumes after the gap
+    env.close()

@@ -139,7 +139,7 @@ def test_intersection_spawning_is_time_based():
             "giveway-left-turn-v0", policy_frequency=policy_frequency, offroad_duration_s=None
         )
         env.reset(seed=11)
-        for _ in range(int(8 * policy_frequency)):
+        for _ in range(int(16 * policy_frequency)):  # past the priority gap (8-22 s)
             env.step(np.array([-1.0, 0.0]))  # the ego stops before the junction
         unwrapped = env.unwrapped
         due = [a for a in unwrapped.arrivals if a.time <= unwrapped.sim_time + 1e-9]
