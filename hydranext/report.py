@@ -70,6 +70,64 @@ def scenario_table(episodes: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def input_range_table(episodes: list[dict]) -> str:
+    """Return the markdown lines on model inputs outside the normaliser's fitted range.
+
+    Reads each episode's ``input_range`` event (the learned policies'
+    :class:`~learned.input_range.InputRangeMonitor` summary). One row per policy and feature:
+    the episodes and steps it was out of range in, its value farthest out, the fitted range,
+    and the excess in fitted standard deviations; a policy whose checkpoint has no fitted
+    range is named apart. Empty when no episode holds such an event.
+    """
+    rows: dict[tuple[str, str], dict] = {}
+    unknown: set[str] = set()
+    counted: dict[str, int] = {}
+    for episode in episodes:
+        for event in episode.get("events", []):
+            record = event.get("input_range")
+            if record is None:
+                continue
+            policy = episode["policy"]
+            counted[policy] = counted.get(policy, 0) + 1
+            if not record["known"]:
+                unknown.add(policy)
+            for name, entry in record["features"].items():
+                row = rows.setdefault(
+                    (policy, name),
+                    {"episodes": 0, "steps": 0, "excess_std": 0.0, "scenarios": set()},
+                )
+                row["episodes"] += 1
+                row["steps"] += entry["steps"]
+                row["scenarios"].add(episode["scenario_id"].removeprefix("hydranext/"))
+                if entry["excess_std"] >= row["excess_std"]:
+                    row.update(excess_std=entry["excess_std"], value=entry["value"])
+                    row["fitted"] = entry["fitted"]
+    if not counted:
+        return ""
+    lines = []
+    if rows:
+        lines += [
+            "| policy | feature | episodes | steps | farthest value | fitted range | excess (std) "
+            "| scenarios |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for (policy, name), row in sorted(rows.items(), key=lambda kv: -kv[1]["excess_std"]):
+            low, high = row["fitted"]
+            lines.append(
+                f"| {policy} | {name} | {row['episodes']} of {counted[policy]} | {row['steps']} "
+                f"| {row['value']:.3g} | [{low:.3g}, {high:.3g}] | {row['excess_std']:.2f} "
+                f"| {', '.join(sorted(row['scenarios']))} |"
+            )
+    else:
+        lines.append("No input left its fitted range.")
+    for policy in sorted(unknown):
+        lines.append(
+            f"\n{policy}: its checkpoint was saved before the normaliser kept its fitted ranges, "
+            "so nothing could be checked; retrain it to get them."
+        )
+    return "\n".join(lines)
+
+
 def write_report(
     out_dir: Path,
     results: dict,
@@ -122,6 +180,17 @@ def write_report(
             f"({len(episodes)} episodes).",
             "",
             scenario_table(episodes),
+            "",
+        ]
+    inputs = input_range_table(episodes)
+    if inputs:
+        lines += [
+            "## Inputs outside the training range",
+            "",
+            "Model inputs of the learned policies outside the range their normaliser was "
+            "fitted on (the training set's minimum and maximum), per feature.",
+            "",
+            inputs,
             "",
         ]
     failures = [e for e in episodes if not e["success"]]

@@ -26,6 +26,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from learned.model import HydraModel, ModelConfig
+from learned.normalizer import FeatureNormalizer
 from sim.files import atomic_write, atomic_write_text, file_sha256, read_json
 
 FORMAT_VERSION = 1
@@ -204,10 +205,21 @@ def load_model(directory: str | os.PathLike) -> tuple[HydraModel, dict]:
     """
     state, record = load_checkpoint(directory)
     model = HydraModel(ModelConfig.from_json(record["model"]))
+    state = _add_missing_ranges(model, state)
     check_state_matches(model, state, str(directory))
     model.load_state_dict(state)
     model.eval()
     return model, record
+
+
+def _add_missing_ranges(model: HydraModel, state: dict[str, torch.Tensor]) -> dict:
+    """Complete a checkpoint saved before the normaliser kept its ranges with "none known"."""
+    state = dict(state)
+    for name, module in model.named_modules():
+        if isinstance(module, FeatureNormalizer) and f"{name}.range_fitted" not in state:
+            for key in module.range_buffer_names():
+                state[f"{name}.{key}"] = getattr(module, key).clone()
+    return state
 
 
 @functools.lru_cache(maxsize=4)

@@ -1,9 +1,13 @@
 """Per-feature standardisation of the model inputs, fitted once on the training set.
 
 The statistics live in registered buffers, so they travel in the model's ``state_dict`` (and
-therefore in the checkpoint) and follow the model across devices. Masked entries (padding agents
-and lane points) are ignored by :meth:`FeatureNormalizer.fit` and stay exactly zero in the output
-of :meth:`FeatureNormalizer.forward`, whatever they held before.
+therefore in the checkpoint) and follow the model across devices. Besides the means and
+standard deviations, :meth:`FeatureNormalizer.fit` keeps each feature's range in the training
+set, so that a policy can say which inputs it meets out of that range
+(:mod:`learned.input_range`); a checkpoint saved before ranges were kept loads with none.
+Masked entries (padding agents and lane points) are ignored by :meth:`FeatureNormalizer.fit`
+and stay exactly zero in the output of :meth:`FeatureNormalizer.forward`, whatever they held
+before.
 """
 
 from __future__ import annotations
@@ -89,10 +93,14 @@ class FeatureNormalizer(nn.Module):
 
     Notes
     -----
-    Buffers ``<field>_mean`` and ``<field>_std`` (one entry per feature) and ``fitted`` (a bool
-    scalar) are persistent. Before :meth:`fit` the transform is the identity (apart from zeroing
-    masked entries).
+    Buffers ``<field>_mean``, ``<field>_std``, ``<field>_min`` and ``<field>_max`` (one entry
+    per feature), ``fitted`` and ``range_fitted`` (bool scalars) are persistent. Before
+    :meth:`fit` the transform is the identity (apart from zeroing masked entries). A state dict
+    without the range buffers (saved before they existed) is completed with these unfitted ones
+    by ``learned.checkpoint``, so that it loads with ``range_fitted`` false.
     """
+
+    RANGE_BUFFERS = ("min", "max")
 
     def __init__(self, cfg: NormalizerConfig | None = None) -> None:
         super().__init__()
@@ -100,7 +108,16 @@ class FeatureNormalizer(nn.Module):
         for group, names in FEATURE_GROUPS.items():
             self.register_buffer(f"{group}_mean", torch.zeros(len(names)))
             self.register_buffer(f"{group}_std", torch.ones(len(names)))
+            self.register_buffer(f"{group}_min", torch.full((len(names),), -math.inf))
+            self.register_buffer(f"{group}_max", torch.full((len(names),), math.inf))
         self.register_buffer("fitted", torch.tensor(False))
+        self.register_buffer("range_fitted", torch.tensor(False))
+
+    @staticmethod
+    def range_buffer_names() -> tuple[str, ...]:
+        """Return the names of the range buffers (absent from checkpoints saved before them)."""
+        bounds = FeatureNormalizer.RANGE_BUFFERS
+        return (*(f"{g}_{b}" for g in FEATURE_GROUPS for b in bounds), "range_fitted")
 
     def _unscaled_index(self, group: str) -> list[int]:
         names = FEATURE_GROUPS[group]
@@ -119,7 +136,8 @@ class FeatureNormalizer(nn.Module):
         Returns
         -------
         FeatureNormalizer
-            ``self``, fitted. A field without any valid entry keeps mean 0 and std 1.
+            ``self``, fitted. A field without any valid entry keeps mean 0 and std 1 (and no
+            range: minus to plus infinity).
 
         Raises
         ------
@@ -149,16 +167,51 @@ class FeatureNormalizer(nn.Module):
                 rows = values.reshape(-1, len(names))
             mean = np.zeros(len(names))
             std = np.ones(len(names))
+            low = np.full(len(names), -np.inf)
+            high = np.full(len(names), np.inf)
             if rows.shape[0] > 0:
                 mean = rows.mean(axis=0)
                 std = np.maximum(rows.std(axis=0), self.cfg.std_floor)
+                low, high = rows.min(axis=0), rows.max(axis=0)
             keep = self._unscaled_index(group)
             mean[keep] = 0.0
             std[keep] = 1.0
             getattr(self, f"{group}_mean").copy_(torch.as_tensor(mean))
             getattr(self, f"{group}_std").copy_(torch.as_tensor(std))
+            getattr(self, f"{group}_min").copy_(torch.as_tensor(low))
+            getattr(self, f"{group}_max").copy_(torch.as_tensor(high))
         self.fitted.fill_(True)
+        self.range_fitted.fill_(True)
         return self
+
+    @torch.no_grad()
+    def extremes(self, batch: Mapping[str, Tensor]) -> dict[str, tuple[Tensor, Tensor]]:
+        """Return each field's smallest and largest valid value per feature and batch row.
+
+        Parameters
+        ----------
+        batch : mapping of str to Tensor
+            Model inputs with a leading batch axis (as for :meth:`forward`).
+
+        Returns
+        -------
+        dict of str to (Tensor, Tensor)
+            Field -> ``(low, high)``, each ``(B, features)``; a row without a valid entry
+            holds ``+inf`` and ``-inf``.
+        """
+        out = {}
+        for group, names in FEATURE_GROUPS.items():
+            x = batch[group].reshape(batch[group].shape[0], -1, len(names))
+            mask_name = GROUP_MASKS[group]
+            valid = (
+                torch.ones(x.shape[:2], dtype=torch.bool)
+                if mask_name is None
+                else batch[mask_name].reshape(x.shape[0], -1)
+            )[..., None]
+            low = torch.where(valid, x, torch.full_like(x, math.inf)).amin(dim=1)
+            high = torch.where(valid, x, torch.full_like(x, -math.inf)).amax(dim=1)
+            out[group] = (low, high)
+        return out
 
     def forward(self, batch: Mapping[str, Tensor]) -> dict[str, Tensor]:
         """Return a normalised shallow copy of ``batch``.

@@ -17,6 +17,7 @@ from controllers.pid import PIDTracker
 from dynamics import Control
 from learned.checkpoint import load_cached_model
 from learned.dataset import observation_batch
+from learned.input_range import InputRangeMonitor
 from learned.model import HydraModel
 from learned.pi_dp import decode_actions
 from sim.observation import Observation
@@ -50,6 +51,21 @@ class LearnedPolicy(Policy):
             if not isinstance(model, HydraModel):
                 raise ValueError(f"model must be a HydraModel, got {type(model).__name__}")
             self.model, self.record = model.eval(), {}
+        self.input_range = InputRangeMonitor(self.model.encoder.normalizer)
+
+    def reset(self, context: EpisodeContext) -> None:
+        """Forget the episode's record of out-of-range inputs."""
+        self.input_range.reset()
+
+    def summary(self) -> dict:
+        """Return the episode's inputs out of the normaliser's fitted range (``input_range``)."""
+        return {"input_range": self.input_range.summary()}
+
+    def _inputs(self, observation: Observation) -> dict:
+        """Return the model batch of one observation, recording inputs out of range."""
+        batch = observation_batch(observation)
+        self.input_range.update(batch)
+        return batch
 
     def _fallback(self, why: str) -> PolicyOutput:
         return PolicyOutput(SAFE_CONTROL, info={"fallback": why})
@@ -73,12 +89,13 @@ class TrajectoryPIDPolicy(LearnedPolicy):
 
     def reset(self, context: EpisodeContext) -> None:
         """Clear the PID windows."""
+        super().reset(context)
         self.pid.reset()
 
     def plan(self, observation: Observation) -> tuple[int, np.ndarray]:
         """Return the selected anchor index and its ego-frame waypoints ``(6, 2)``."""
         with torch.inference_mode():
-            return self._trajectory(self.model.encoder(observation_batch(observation)))
+            return self._trajectory(self.model.encoder(self._inputs(observation)))
 
     def act(self, observation: Observation, context: EpisodeContext) -> PolicyOutput:
         """Track the selected trajectory with the PID."""
@@ -97,7 +114,7 @@ class ControlDecoderPolicy(LearnedPolicy):
     def act(self, observation: Observation, context: EpisodeContext) -> PolicyOutput:
         """Apply the first of the decoded controls (C^1, at either of pi_ctrl's rates)."""
         with torch.inference_mode():
-            scene = self.model.encoder(observation_batch(observation))
+            scene = self.model.encoder(self._inputs(observation))
             decoded = self.model.pi_ctrl.decode(self.model.pi_ctrl(*scene))
         first = decoded["controls"][0, 0].numpy()
         brake_prob = float(decoded["brake_prob"][0, 0])
@@ -117,6 +134,7 @@ class DiffusionRandomPolicy(LearnedPolicy):
 
     def reset(self, context: EpisodeContext) -> None:
         """Seed the sampler and the pick from the episode seed."""
+        super().reset(context)
         self.generator = torch.Generator().manual_seed(int(context.seed))
         self.rng = np.random.default_rng([int(context.seed), 31])
 
@@ -127,7 +145,7 @@ class DiffusionRandomPolicy(LearnedPolicy):
         applied, which is the same control at either rate.
         """
         with torch.inference_mode():
-            scene = self.model.encoder(observation_batch(observation))
+            scene = self.model.encoder(self._inputs(observation))
             actions = self.model.pi_dp.sample(*scene, generator=self.generator)
             return decode_actions(actions)[0].numpy()
 

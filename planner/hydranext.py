@@ -438,6 +438,7 @@ class HydraNeXtPolicy(ProposalSampling, LearnedPolicy):
 
     def reset(self, context: EpisodeContext) -> None:
         """Clear the PID windows (and the T tracker) and seed the sampler from the episode seed."""
+        super().reset(context)
         self.pid.reset()
         if self._tracker is not None:
             self._tracker.reset()
@@ -512,6 +513,8 @@ class HydraNeXtPolicy(ProposalSampling, LearnedPolicy):
         picked = ctrl = props = None
         with torch.inference_mode():
             batch = collate([observation_batch(o) for o in observations])
+            for row, policy in enumerate(policies):
+                policy.input_range.update(batch, row)
             scene = lead._branch(
                 "encoder", lambda: model.encoder(batch), fallbacks, timings, "encoder"
             )
@@ -810,6 +813,7 @@ class TrajectoryTrackerPolicy(LearnedPolicy):
 
     def reset(self, context: EpisodeContext) -> None:
         """Forget the tracker's state."""
+        super().reset(context)
         self.tracker.reset()
 
     def act(self, observation: Observation, context: EpisodeContext) -> PolicyOutput:
@@ -817,7 +821,7 @@ class TrajectoryTrackerPolicy(LearnedPolicy):
         state = np.asarray(observation.ego_state, dtype=float)
         try:
             with torch.inference_mode():
-                scene = self.model.encoder(observation_batch(observation))
+                scene = self.model.encoder(self._inputs(observation))
                 anchor, traj = self._trajectory(scene)
         except Exception as exc:  # noqa: BLE001
             return self._fallback(f"pi_traj failed: {type(exc).__name__}: {exc}")

@@ -29,7 +29,6 @@ import torch
 from controllers.base import ReferenceTrajectory
 from controllers.registry import make_tracker
 from dynamics.frames import ego_to_world
-from learned.dataset import observation_batch
 from learned.model import HydraModel
 from learned.schema import POLICY_DT
 from planner.branches import LearnedPolicy
@@ -102,6 +101,7 @@ class MPCProjectionPolicy(ProposalSampling, LearnedPolicy):
 
     def reset(self, context: EpisodeContext) -> None:
         """Forget the tracker's plan and seed the sampler from the episode seed."""
+        super().reset(context)
         self.tracker.reset()
         self._seed(context.seed)
         self.last = None
@@ -113,7 +113,7 @@ class MPCProjectionPolicy(ProposalSampling, LearnedPolicy):
         notes: list[str] = []
         try:
             with torch.inference_mode():
-                scene = self.model.encoder(observation_batch(observation))
+                scene = self.model.encoder(self._inputs(observation))
                 anchor, traj = self._trajectory(scene)
                 if self.target == "matched":
                     try:

@@ -82,6 +82,14 @@ class Policy(ABC):
         """Prepare for a new episode (clear trackers, seed generators)."""
         return None
 
+    def summary(self) -> dict:
+        """Return what the policy has to say about the finished episode (none by default).
+
+        The runner records a non-empty summary as the trace's last event (the learned
+        policies: ``input_range``, the inputs that left their normaliser's fitted range).
+        """
+        return {}
+
     @abstractmethod
     def act(self, observation: Observation, context: EpisodeContext) -> PolicyOutput:
         """Return the decision for the current step."""

@@ -189,6 +189,9 @@ class Episode:
         try:
             if self.injector is not None:
                 self.events.append({"step": self.step, "faults": self.injector.summary()})
+            summary = self.policy.summary()
+            if summary:
+                self.events.append({"step": self.step, **summary})
             infractions = list(self.monitor.infractions)
             if self.termination == "timeout":
                 infractions.append(Infraction("timeout", self.step * DT, "time limit reached"))

@@ -174,7 +174,7 @@ def test_failed_mpc_stops_and_says_why(name, solve, status):
     trace = result.trace
     assert trace.controls.shape[0] == 20
     assert_valid_controls(trace.controls)
-    events = [e["fallback"] for e in trace.events]
+    events = [e["fallback"] for e in trace.events if "fallback" in e]
     assert len(events) == 20 and all(f"mpc-osqp: stop ({status})" in e for e in events)
     # the controlled stop decelerates: the speed falls every step
     assert np.all(np.diff(trace.states[:, 3]) < 0)
@@ -194,9 +194,10 @@ def test_intermittent_mpc_failures_walk_the_previous_plan(name):
     trace = result.trace
     assert trace.controls.shape[0] == 20
     assert_valid_controls(trace.controls)
-    assert [e["step"] for e in trace.events] == list(range(1, 20, 2))
+    fallbacks = [e for e in trace.events if "fallback" in e]
+    assert [e["step"] for e in fallbacks] == list(range(1, 20, 2))
     # traj+mpc names the tracker and the solver status; lane-mpc records the fallback only
     expected = (
         "mpc-osqp: shifted_plan (primal infeasible)" if name == "traj+mpc" else "shifted_plan"
     )
-    assert all(e["fallback"] == expected for e in trace.events)
+    assert all(e["fallback"] == expected for e in fallbacks)

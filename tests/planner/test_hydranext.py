@@ -104,7 +104,10 @@ def test_policies_drive_in_closed_loop(name, checkpoint, short_episodes):
     controls = result.trace.controls
     assert controls.shape[0] >= 5 and np.isfinite(controls).all()
     assert set(np.unique(controls[:, 0])) <= {0.0, 1.0}
-    assert result.trace.events == []
+    # no step event; the one summary says the shipped checkpoint's inputs were checked or not
+    (summary,) = result.trace.events
+    assert set(summary) == {"step", "input_range"}
+    assert summary["input_range"]["steps"] == controls.shape[0]
 
 
 def test_hydranext_step_records_matching(checkpoint, scene):
@@ -185,8 +188,9 @@ def test_nan_proposals_fall_back_to_the_two_branch_ensemble(
     assert policy.last.proposals is None
     result = run_episode(policy, SCENARIO, 100_000)
     assert np.isfinite(result.trace.controls).all()
-    assert len(result.trace.events) == result.trace.controls.shape[0]
-    assert all("pi_dp" in e["fallback"] for e in result.trace.events)
+    fallbacks = [e for e in result.trace.events if "fallback" in e]
+    assert len(fallbacks) == result.trace.controls.shape[0]
+    assert all("pi_dp" in e["fallback"] for e in fallbacks)
 
 
 def test_partly_nan_proposals_are_dropped(checkpoint, scene, monkeypatch):
