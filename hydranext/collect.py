@@ -32,7 +32,9 @@ from learned.schema import SCHEMA_VERSION, sample_fields, validate_sample_arrays
 from planner.registry import make_policy, parse_policy_name
 from sim.files import atomic_write, atomic_write_text, file_sha256
 from sim.runner import run_episode
-from sim.scenarios import SCENARIO_IDS, SCENARIOS
+from sim.scenarios import DATA_IDS, SCENARIOS
+from sim.scenarios.stock_ids import check_supported, is_stock
+from sim.scenarios.stock_random import randomised_config
 from sim.seeds import HELD_OUT, check_seeds
 
 
@@ -43,7 +45,7 @@ class CollectConfig:
     Parameters
     ----------
     scenarios : tuple of str
-        Scenario ids.
+        Scenario ids: the project's, and highway-env's own environments (``"highway-v0"``).
     seeds : tuple of int
         Reset seeds; every scenario is driven once from each.
     sample_every : int
@@ -57,6 +59,10 @@ class CollectConfig:
     allow_held_out : bool
         Collect validation, evaluation or test seeds (refused otherwise: held-out data for
         open-loop reports only; ``--allow-eval-seeds``). Recorded in the manifest.
+    randomise_stock : bool
+        Drive each stock environment episode in a configuration drawn from its seed
+        (:func:`sim.scenarios.stock_random.randomised_config`: lanes, traffic density and
+        count); false: the environment's defaults. Each episode's keys are in the manifest.
     """
 
     scenarios: tuple[str, ...]
@@ -66,6 +72,7 @@ class CollectConfig:
     perturbation: PerturbationConfig = field(default_factory=PerturbationConfig)
     policy: str = "expert"
     allow_held_out: bool = False
+    randomise_stock: bool = True
 
     def __post_init__(self) -> None:
         for name in ("scenarios", "seeds"):
@@ -74,8 +81,10 @@ class CollectConfig:
         if not self.scenarios:
             raise ValueError("scenarios must not be empty")
         for sid in self.scenarios:
-            if sid not in SCENARIOS:
-                raise ValueError(f"unknown scenario {sid!r}; valid ids: {', '.join(SCENARIOS)}")
+            if sid not in DATA_IDS:
+                if is_stock(sid):
+                    check_supported(sid)  # a stock one the harness cannot drive: says why
+                raise ValueError(f"unknown scenario {sid!r}; valid ids: {', '.join(DATA_IDS)}")
         if not self.seeds:
             raise ValueError("seeds must not be empty")
         for seed in self.seeds:
@@ -83,8 +92,9 @@ class CollectConfig:
                 raise ValueError(f"seeds must be non-negative integers, got {seed!r}")
         if len(set(self.seeds)) != len(self.seeds):
             raise ValueError("seeds must not repeat")
-        if not isinstance(self.allow_held_out, bool):
-            raise ValueError(f"allow_held_out must be a bool, got {self.allow_held_out!r}")
+        for name in ("allow_held_out", "randomise_stock"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be a bool, got {getattr(self, name)!r}")
         if not self.allow_held_out:
             check_seeds(self.seeds, HELD_OUT, "hydranext collect", "--allow-eval-seeds")
         parse_policy_name(self.policy)  # raises naming an unknown policy
@@ -102,6 +112,12 @@ class CollectConfig:
         eps = self.episodes()
         n = self.shard_episodes
         return [eps[i : i + n] for i in range(0, len(eps), n)]
+
+    def env_config(self, scenario_id: str, seed: int) -> dict:
+        """Return the environment config keys of one episode (empty for the project's)."""
+        if scenario_id in SCENARIOS or not self.randomise_stock:
+            return {}
+        return randomised_config(scenario_id, seed)
 
     def to_json(self) -> dict:
         """Return a JSON-serialisable form (what the manifest stores)."""
@@ -124,6 +140,7 @@ class CollectConfig:
             perturbation=PerturbationConfig(**pert),
             policy=str(data["policy"]),
             allow_held_out=bool(data.get("allow_held_out", False)),
+            randomise_stock=bool(data.get("randomise_stock", True)),
         )
 
 
@@ -142,9 +159,10 @@ def collect_shard(config_json: dict, index: int, out_dir: str) -> dict:
     chunks, summary = [], []
     for scenario_id, seed in episodes:
         recorder = RecordingPolicy(make_policy(config.policy), config.perturbation, seed=index)
-        result = run_episode(recorder, scenario_id, seed)
+        env_config = config.env_config(scenario_id, seed)
+        result = run_episode(recorder, scenario_id, seed, env_config=env_config or None)
         arrays = episode_samples(
-            recorder.log, SCENARIO_IDS.index(scenario_id), seed, config.sample_every
+            recorder.log, DATA_IDS.index(scenario_id), seed, config.sample_every
         )
         count = 0 if arrays is None else int(arrays["step"].shape[0])
         if arrays is not None:
@@ -158,6 +176,7 @@ def collect_shard(config_json: dict, index: int, out_dir: str) -> dict:
                 "termination": result.trace.termination,
                 "driving_score": result.metrics.driving_score,
                 "success": bool(result.metrics.success),
+                **({"env_config": env_config} if env_config else {}),
             }
         )
     fields = sample_fields()
@@ -287,7 +306,7 @@ def collect(
 def _adopt(config: CollectConfig, index: int, path: Path, arrays: dict) -> dict:
     episodes = []
     for sid, seed in config.shards()[index]:
-        sel = (arrays["scenario"] == SCENARIO_IDS.index(sid)) & (arrays["seed"] == seed)
+        sel = (arrays["scenario"] == DATA_IDS.index(sid)) & (arrays["seed"] == seed)
         episodes.append({"scenario": sid, "seed": seed, "samples": int(sel.sum())})
     return {
         "name": path.name,

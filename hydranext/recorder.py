@@ -181,7 +181,7 @@ def episode_samples(
     log : EpisodeLog
         The recording.
     scenario_index : int
-        Index of the scenario in :data:`sim.scenarios.SCENARIO_IDS`.
+        Index of the scenario in :data:`sim.scenarios.DATA_IDS`.
     seed : int
         The episode's reset seed.
     sample_every : int

@@ -21,7 +21,7 @@ import numpy as np
 
 from learned.schema import SCHEMA_VERSION, sample_fields, validate_sample_arrays
 from sim.files import file_sha256, read_json
-from sim.scenarios import SCENARIO_IDS
+from sim.scenarios import DATA_IDS
 
 MANIFEST = "manifest.json"
 CODE_VERSION = "hydranext-0.1.0"
@@ -191,7 +191,7 @@ def load_collections(
         "samples": int(sum(m["samples"] for m in manifests)),
         "shards": [s for m in manifests for s in m["shards"]],
         "config": {
-            "scenarios": [s for s in SCENARIO_IDS if s in scenarios],
+            "scenarios": [s for s in DATA_IDS if s in scenarios],
             "seeds": sorted({int(s) for m in manifests for s in m["config"]["seeds"]}),
         },
         "parts": [

@@ -91,7 +91,7 @@ def sample_fields(obs: ObservationConfig | None = None) -> dict[str, Field]:
         "agent_future_mask": Field((k, FUTURE_STEPS), "bool", "agent exists at that time"),
         "ego_state_world": Field((4,), "float64", "ego x, y, yaw, v in the world frame"),
         # ---- bookkeeping
-        "scenario": Field((), "int16", "index into sim.scenarios.SCENARIO_IDS"),
+        "scenario": Field((), "int16", "index into sim.scenarios.DATA_IDS"),
         "seed": Field((), "int64", "episode reset seed"),
         "step": Field((), "int32", "policy step within the episode"),
     }

@@ -49,7 +49,7 @@ from learned.pi_traj import (
 from learned.vocabulary import build_vocabulary
 from sim.files import atomic_write
 from sim.observation import EGO_FEATURES
-from sim.scenarios import SCENARIO_IDS
+from sim.scenarios import DATA_IDS
 from sim.seeds import HELD_OUT, check_seeds
 
 EGO_STATUS_CHOICES = {"status": STATUS_EGO_FEATURES, "all": EGO_FEATURES}
@@ -310,7 +310,7 @@ def successful_samples(arrays: dict, manifest: dict, indices: np.ndarray) -> np.
     ValueError
         If no sample is left.
     """
-    position = {sid: k for k, sid in enumerate(SCENARIO_IDS)}
+    position = {sid: k for k, sid in enumerate(DATA_IDS)}
     good = {
         (position[e["scenario"]], int(e["seed"]))
         for shard in manifest["shards"]

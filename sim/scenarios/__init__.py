@@ -29,12 +29,13 @@ import gymnasium as gym
 from gymnasium.envs.registration import register
 from gymnasium.envs.registration import registry as gym_registry
 
-from sim.scenarios.registry import GROUPS, SCENARIO_IDS, SCENARIOS, resolve_scenarios
+from sim.scenarios.registry import DATA_IDS, GROUPS, SCENARIO_IDS, SCENARIOS, resolve_scenarios
 from sim.scenarios.spec import GROUP_NAMES, ScenarioSpec, SpeedLimitZone
 from sim.scenarios.stock import make_stock_env
 from sim.scenarios.stock_ids import is_stock
 
 __all__ = [
+    "DATA_IDS",
     "GROUPS",
     "GROUP_NAMES",
     "SCENARIOS",

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from sim.scenarios.spec import GROUP_NAMES, ScenarioSpec, SpeedLimitZone
-from sim.scenarios.stock_ids import STOCK_DEFAULT, check_supported, is_stock
+from sim.scenarios.stock_ids import STOCK_DATA_IDS, STOCK_DEFAULT, check_supported, is_stock
 
 _SPEED_ZONE = SpeedLimitZone(200.0, 320.0, 15.0)
 
@@ -105,7 +105,11 @@ SCENARIOS: dict[str, ScenarioSpec] = {spec.id: spec for spec in _SPECS}
 """Every scenario, by gymnasium id."""
 
 SCENARIO_IDS: tuple[str, ...] = tuple(SCENARIOS)
-"""Scenario ids in a fixed order (datasets store a scenario as its index here)."""
+"""The project's scenario ids in a fixed order."""
+
+DATA_IDS: tuple[str, ...] = SCENARIO_IDS + STOCK_DATA_IDS
+"""Every environment a collection can hold, in a fixed order (a sample stores its scenario as
+its index here): the project's scenarios, then the stock environments."""
 
 GROUPS: dict[str, list[str]] = {
     group: [spec.id for spec in _SPECS if spec.group == group] for group in GROUP_NAMES

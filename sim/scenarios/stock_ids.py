@@ -74,3 +74,33 @@ def check_supported(env_id: str) -> None:
 
 STOCK_DEFAULT: tuple[str, ...] = ("highway-v0", "merge-v0", "roundabout-v0", "intersection-v1")
 """What ``--scenarios stock`` selects."""
+
+
+STOCK_DATA_IDS: tuple[str, ...] = (
+    "exit-v0",
+    "exit-v1",
+    "highway-v0",
+    "highway-fast-v0",
+    "intersection-v0",
+    "intersection-v1",
+    "intersection-v2",
+    "merge-v0",
+    "merge-v1",
+    "merge-generic-v0",
+    "merge-generic-v1",
+    "racetrack-v0",
+    "racetrack-v1",
+    "racetrack-large-v0",
+    "racetrack-large-v1",
+    "racetrack-oval-v0",
+    "racetrack-oval-v1",
+    "roundabout-v0",
+    "roundabout-v1",
+    "roundabout-generic-v0",
+    "roundabout-generic-v1",
+    "two-way-v0",
+    "u-turn-v0",
+    "u-turn-v1",
+)
+"""The stock ids a collection can hold, in a fixed order: a sample stores its environment as
+an index (``sim.scenarios.DATA_IDS``), which must not move when highway-env registers more."""

@@ -268,3 +268,35 @@ def test_collect_command_refuses_validation_seeds(capsys, tmp_path):
     assert main(["collect", "--seeds", "5000-5001", "--out", str(tmp_path / "c")]) == 2
     err = capsys.readouterr().err
     assert "seed 5000 lies in the validation split" in err and "Traceback" not in err
+
+
+def test_stock_environments_are_collected_in_randomised_configurations(tmp_path):
+    """A stock episode is driven in the configuration its seed draws, stored under its
+    DATA_IDS index, and the manifest says which keys it had."""
+    from sim.scenarios import DATA_IDS, make_env
+    from sim.scenarios.stock_random import randomised_config
+
+    env_id, seed = "highway-fast-v0", 7
+    drawn = randomised_config(env_id, seed)
+    assert drawn == randomised_config(env_id, seed)  # a pure function of id and seed
+    assert set(drawn) == {"lanes_count", "vehicles_density", "vehicles_count"}
+    assert 2 <= drawn["lanes_count"] <= 5 and 10 <= drawn["vehicles_count"] <= 50
+    assert randomised_config("roundabout-v0", seed) == {}
+    env = make_env(env_id, **drawn)
+    env.reset(seed=seed)
+    lanes = env.unwrapped.road.network.all_side_lanes(env.unwrapped.ego.lane_index)
+    assert len(lanes) == drawn["lanes_count"]
+    env.close()
+
+    config = CollectConfig(scenarios=(env_id,), seeds=(seed,), sample_every=10)
+    manifest = collect(config, tmp_path / "stock", workers=1, progress=False)
+    (episode,) = manifest["shards"][0]["episodes"]
+    assert episode["env_config"] == drawn and episode["scenario"] == env_id
+    arrays, _ = load_collection(tmp_path / "stock")
+    assert arrays["step"].shape[0] == episode["samples"] > 0
+    assert set(arrays["scenario"].tolist()) == {DATA_IDS.index(env_id)}
+    with pytest.raises(ValueError, match="parking"):
+        CollectConfig(scenarios=("parking-v0",), seeds=(1,))
+    defaults = CollectConfig(scenarios=(env_id,), seeds=(seed,), randomise_stock=False)
+    assert defaults.env_config(env_id, seed) == {}
+    assert CollectConfig.from_json(config.to_json()) == config
