@@ -3,10 +3,11 @@
 Not part of the paper's method (an extension, off in ``hydranext@guard=off``). The final
 control tuple is held for ``horizon_s`` through the same bicycle and actuation map the
 refinement rolls its candidates through, and so is a full brake with the same steer; the other
-agents keep their observed velocity (constant-velocity boxes from their tokens). If the held
-control overlaps an agent's box within the horizon and braking would not hit anyone as soon,
-the guard replaces the control by the brake. An agent that would hit the ego however it brakes
-(from behind) is no reason to brake.
+agents keep their observed velocity (constant-velocity boxes from their tokens), or follow the
+observed lane they drive on (``GuardConfig.forecast = "lane"``,
+:mod:`planner.token_forecast`). If the held control overlaps an agent's box within the horizon
+and braking would not hit anyone as soon, the guard replaces the control by the brake. An agent
+that would hit the ego however it brakes (from behind) is no reason to brake.
 
 The emergency brake (:func:`emergency_brake`) decides how hard a brake is: the actuation map's
 ``brake = 1`` decelerates at 4 m/s^2, inside the comfort bound the learned decoders were trained
@@ -27,6 +28,7 @@ import numpy as np
 
 from dynamics import ActuationMap, Control, KinematicBicycle, VehicleParams
 from dynamics.geometry import boxes_overlap
+from planner.token_forecast import FORECASTS, AgentPaths, constant_velocity, lane_following
 from sim.observation import AGENT_FEATURES
 
 _X, _Y, _COS, _SIN, _VX, _VY, _LEN, _WID = (
@@ -52,6 +54,9 @@ class GuardConfig:
         highway-env's acceleration limit. ``None`` turns the emergency brake off.
     emergency_horizon_s : float
         How long the brakes are held when the emergency brake compares them [s].
+    forecast : {"cv", "lane"}
+        How the agents move over the horizon (:mod:`planner.token_forecast`): their observed
+        velocity, or along the observed lane they drive on.
 
     Raises
     ------
@@ -65,8 +70,11 @@ class GuardConfig:
     margin_m: float = 0.2
     emergency_decel: float | None = 5.0
     emergency_horizon_s: float = 3.0
+    forecast: str = "cv"
 
     def __post_init__(self) -> None:
+        if self.forecast not in FORECASTS:
+            raise ValueError(f"forecast must be one of {FORECASTS}, got {self.forecast!r}")
         if self.emergency_decel is not None:
             value = self.emergency_decel
             if isinstance(value, bool) or not isinstance(value, (int, float)):
@@ -97,6 +105,7 @@ def first_collision(
     agent_mask: np.ndarray,
     params: VehicleParams,
     config: GuardConfig,
+    paths: AgentPaths | None = None,
 ) -> tuple[int | None, int | None]:
     """Return the first rollout step at which the ego's box overlaps an agent's, and the agent.
 
@@ -110,19 +119,25 @@ def first_collision(
     params : dynamics.VehicleParams
         The ego's size.
     config : GuardConfig
+    paths : AgentPaths, optional
+        The agents' forecast poses for at least the rollout's steps (all K rows); their
+        observed velocity otherwise.
 
     Returns
     -------
     (int or None, int or None)
         The step (1 .. T) and the agent's row, or ``(None, None)``.
     """
-    tokens = np.asarray(agents, dtype=float)[np.asarray(agent_mask, dtype=bool)]
-    rows = np.flatnonzero(agent_mask)
+    valid = np.asarray(agent_mask, dtype=bool)
+    tokens = np.asarray(agents, dtype=float)[valid]
+    rows = np.flatnonzero(valid)
     if tokens.size == 0:
         return None, None
     steps = ego_states.shape[0] - 1
-    t = config.dt * np.arange(1, steps + 1)
-    centers = tokens[None, :, [_X, _Y]] + t[:, None, None] * tokens[None, :, [_VX, _VY]]
+    if paths is None:
+        paths = constant_velocity(np.asarray(agents, dtype=float), steps, config.dt)
+    centers = paths.centers[:steps, valid]
+    agent_cos, agent_sin = paths.cos[:steps, valid], paths.sin[:steps, valid]
     half_b = 0.5 * tokens[:, [_LEN, _WID]]
     ego = ego_states[1:]
     half_a = np.array([0.5 * params.length + config.margin_m, 0.5 * params.width + config.margin_m])
@@ -141,8 +156,8 @@ def first_collision(
         np.sin(yaw),
         half_a[0],
         half_a[1],
-        tokens[agents_k, _COS],
-        tokens[agents_k, _SIN],
+        agent_cos[steps_k, agents_k],
+        agent_sin[steps_k, agents_k],
         half_b[agents_k, 0],
         half_b[agents_k, 1],
     )
@@ -238,6 +253,7 @@ def guard_control(
     config: GuardConfig,
     actuation: ActuationMap,
     model: KinematicBicycle,
+    lanes: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[Control, str | None]:
     """Return the control to apply and, when the guard brakes, why.
 
@@ -252,12 +268,14 @@ def guard_control(
     config : GuardConfig
     actuation, model
         The actuation map and bicycle the refinement rolls through.
+    lanes : (ndarray, ndarray), optional
+        The observation's lane tokens and mask, for ``config.forecast == "lane"``.
     """
     if control.brake:
         return control, None
     stop = Control(1, 0.0, control.steer)
     found = _escaped_hit(
-        control, stop, actuation, actuation, agents, agent_mask, speed, config, model
+        control, stop, actuation, actuation, agents, agent_mask, speed, config, model, lanes
     )
     if found is None:
         return control, None
@@ -277,22 +295,29 @@ def _escaped_hit(
     speed: float,
     config: GuardConfig,
     model: KinematicBicycle,
+    lanes: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[int, int] | None:
     """Return ``(step, agent)`` of the hit of holding ``held`` when ``alternative`` avoids it.
 
-    Both are held for ``config.steps`` through their actuation maps; ``None`` when ``held``
-    hits nobody, or ``alternative`` hits someone as soon or sooner.
+    Both are held for ``config.steps`` through their actuation maps, against the agents as
+    ``config.forecast`` moves them; ``None`` when ``held`` hits nobody, or ``alternative``
+    hits someone as soon or sooner.
     """
     params = model.params
     mask = reachable(agents, agent_mask, speed, params, config)
     if not mask.any():
         return None
+    paths = None
+    if config.forecast == "lane":
+        if lanes is None:
+            raise ValueError("the lane-following forecast needs the observation's lanes")
+        paths = lane_following(agents, mask, *lanes, config.steps, config.dt)
     states = hold_rollout(held, speed, config.steps, held_map, model, config.dt)
-    hit, agent = first_collision(states, agents, mask, params, config)
+    hit, agent = first_collision(states, agents, mask, params, config, paths)
     if hit is None:
         return None
     states = hold_rollout(alternative, speed, config.steps, alternative_map, model, config.dt)
-    hit_alternative, _ = first_collision(states, agents, mask, params, config)
+    hit_alternative, _ = first_collision(states, agents, mask, params, config, paths)
     if hit_alternative is not None and hit_alternative <= hit:
         return None
     return hit, agent
@@ -306,14 +331,15 @@ def emergency_brake(
     config: GuardConfig,
     actuation: ActuationMap,
     model: KinematicBicycle,
+    lanes: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> str | None:
     """Return why a braking step must brake at ``config.emergency_decel``, or ``None``.
 
     Both brakes (the actuation map's ``brake = 1`` and one at ``emergency_decel``, the same
-    steer) are held for ``emergency_horizon_s`` through the same rollout as the guard's; the
-    agents keep their observed velocity. The harder brake is chosen only when the ordinary one
-    hits an agent and the harder one hits nobody, or hits later (a follower that would hit the
-    ego sooner under the harder brake keeps the ordinary one).
+    steer) are held for ``emergency_horizon_s`` through the same rollout as the guard's, the
+    agents forecast as ``config.forecast`` says. The harder brake is chosen only when the
+    ordinary one hits an agent and the harder one hits nobody, or hits later (a follower that
+    would hit the ego sooner under the harder brake keeps the ordinary one).
 
     Parameters
     ----------
@@ -326,6 +352,8 @@ def emergency_brake(
     config : GuardConfig
     actuation, model
         The actuation map and bicycle the refinement rolls through.
+    lanes : (ndarray, ndarray), optional
+        The observation's lane tokens and mask, for ``config.forecast == "lane"``.
     """
     if not control.brake or config.emergency_decel is None:
         return None
@@ -334,7 +362,9 @@ def emergency_brake(
     long = dataclasses.replace(config, horizon_s=config.emergency_horizon_s)
     brake = Control(1, 0.0, control.steer)
     hard = dataclasses.replace(actuation, brake_decel=config.emergency_decel)
-    found = _escaped_hit(brake, brake, actuation, hard, agents, agent_mask, speed, long, model)
+    found = _escaped_hit(
+        brake, brake, actuation, hard, agents, agent_mask, speed, long, model, lanes
+    )
     if found is None:
         return None
     return (

@@ -650,9 +650,10 @@ class HydraNeXtPolicy(ProposalSampling, LearnedPolicy):
             return record
         actuation, bicycle = default_models()
         scene = (observation.agents, observation.agent_mask, speed, self.config.guard)
+        lanes = (observation.lanes, observation.lane_mask)
         start = time.perf_counter()
         try:
-            control, reason = guard_control(record.control, *scene, actuation, bicycle)
+            control, reason = guard_control(record.control, *scene, actuation, bicycle, lanes)
         except Exception as exc:  # noqa: BLE001 - the guard must never end an episode
             record.fallbacks.append(f"guard failed: {type(exc).__name__}: {exc}")
             return record
@@ -663,7 +664,7 @@ class HydraNeXtPolicy(ProposalSampling, LearnedPolicy):
             record.control = control
         start = time.perf_counter()
         try:
-            emergency = emergency_brake(record.control, *scene, actuation, bicycle)
+            emergency = emergency_brake(record.control, *scene, actuation, bicycle, lanes)
         except Exception as exc:  # noqa: BLE001 - keep the ordinary brake on a failure
             record.fallbacks.append(f"emergency check failed: {type(exc).__name__}: {exc}")
             emergency = None

@@ -136,6 +136,12 @@ def _emergency(config: HydraNeXtConfig, on: object) -> HydraNeXtConfig:
     )
 
 
+def _forecast(config: HydraNeXtConfig, name: object) -> HydraNeXtConfig:
+    if config.guard is None:
+        raise ValueError("the forecast is the guard's, which is off")
+    return dataclasses.replace(config, guard=dataclasses.replace(config.guard, forecast=name))
+
+
 @dataclass(frozen=True)
 class VariantKey:
     """One ``key=value`` of a ``hydranext@...`` variant.
@@ -174,6 +180,9 @@ VARIANT_KEYS: dict[str, VariantKey] = {
     "guard": VariantKey(_on_off, _guard, "the collision guard: on or off"),
     "emergency": VariantKey(
         _on_off, _emergency, "the guard's 5 m/s^2 emergency brake: on or off (needs the guard)"
+    ),
+    "forecast": VariantKey(
+        str, _forecast, "the guard's forecast of the agents: cv or lane (needs the guard)"
     ),
     "score": VariantKey(
         _score, _field("score_weights"), "pi_traj's score weights: release or checkpoint"
