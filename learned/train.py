@@ -46,7 +46,7 @@ from learned.pi_traj import (
     ScoreWeights,
     TrajectoryDecoderConfig,
 )
-from learned.vocabulary import build_vocabulary
+from learned.vocabulary import build_vocabulary, stop_anchors
 from sim.files import atomic_write
 from sim.observation import EGO_FEATURES
 from sim.scenarios import DATA_IDS
@@ -91,7 +91,11 @@ class TrainConfig:
     ema_decay : float
         Decay of the moving average of the pi_dp weights.
     vocab_size : int
-        Anchors of the k-means vocabulary.
+        Anchors of the vocabulary (k-means clusters, and the stop anchors if any).
+    stop_anchors : bool
+        Add :func:`learned.vocabulary.stop_anchors` (straight stops at 2-30 m) to the
+        vocabulary: k-means over expert data gives none that stops beyond 5 m, so no anchor
+        could wait at a stop line. Checkpoints before this option had none.
     d_model : int
         Token width of every part.
     val_fraction : float
@@ -136,6 +140,7 @@ class TrainConfig:
     warmup_steps: int = 100
     ema_decay: float = 0.995
     vocab_size: int = 1024
+    stop_anchors: bool = True
     d_model: int = 64
     val_fraction: float = 0.05
     seed: int = 0
@@ -168,8 +173,9 @@ class TrainConfig:
             object.__setattr__(self, "losses", LossWeights(**self.losses))
         check_frequency("ctrl_hz", self.ctrl_hz)
         check_frequency("dp_hz", self.dp_hz)
-        if not isinstance(self.exclude_failed, bool):
-            raise ValueError(f"exclude_failed must be a bool, got {self.exclude_failed!r}")
+        for name in ("exclude_failed", "stop_anchors"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be a bool, got {getattr(self, name)!r}")
         for name in POSITIVE_INT_FIELDS:
             value = getattr(self, name)
             if isinstance(value, bool) or not (isinstance(value, int) and value >= 1):
@@ -238,6 +244,8 @@ def vocabulary_and_labels(
     label_config = config.label_config()
     label_key = hashlib.sha256(json.dumps(asdict(label_config), sort_keys=True).encode())
     key = f"{data_hash[:16]}-v{config.vocab_size}-s{config.seed}-l{label_key.hexdigest()[:8]}"
+    if config.stop_anchors:
+        key += "-stops"
     if fit_indices is not None:
         fit = np.asarray(fit_indices, dtype=np.int64)
         key += f"-f{hashlib.sha256(fit.tobytes()).hexdigest()[:8]}"
@@ -252,7 +260,8 @@ def vocabulary_and_labels(
             pass
     start = time.perf_counter()
     trajectories = arrays["traj"] if fit_indices is None else arrays["traj"][fit]
-    anchors = build_vocabulary(trajectories, config.vocab_size, seed=config.seed)
+    extra = stop_anchors() if config.stop_anchors else None
+    anchors = build_vocabulary(trajectories, config.vocab_size, seed=config.seed, extra=extra)
     if progress:
         print(f"vocabulary: {config.vocab_size} anchors in {time.perf_counter() - start:.1f} s")
     start = time.perf_counter()
@@ -693,6 +702,7 @@ def recalibrate(
     train_cfg = record["train"]
     cfg = TrainConfig(
         vocab_size=int(train_cfg["vocab_size"]),
+        stop_anchors=bool(train_cfg.get("stop_anchors", False)),
         seed=int(train_cfg["seed"]),
         val_fraction=float(train_cfg["val_fraction"]),
         progress_reference=record.get("label_config", {}).get("progress_reference", "best"),
@@ -731,9 +741,9 @@ def _json_config(cfg: TrainConfig) -> dict:
 def _resume_config(cfg: TrainConfig) -> dict:
     """Return the recipe a saved training state must match to be resumed.
 
-    The frequencies, ``exclude_failed``, ``ego_status``, ``metrics`` and ``progress_reference``
-    enter only when they differ from what training did before they existed, so that a training
-    state saved then (same recipe) still resumes.
+    The frequencies, ``exclude_failed``, ``ego_status``, ``metrics``, ``progress_reference``
+    and ``stop_anchors`` enter only when they differ from what training did before they
+    existed, so that a training state saved then (same recipe) still resumes.
     """
     record = _json_config(cfg)
     defaults = (
@@ -744,6 +754,7 @@ def _resume_config(cfg: TrainConfig) -> dict:
         ("metrics", list(LEGACY_METRIC_HEADS)),
         ("progress_reference", "best"),
         ("allow_held_out", False),
+        ("stop_anchors", False),
     )
     for name, default in defaults:
         if record.get(name) == default:

@@ -51,6 +51,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="train only on episodes the expert completed (validation keeps all)",
     )
     tr.add_argument(
+        "--no-stop-anchors",
+        dest="stop_anchors",
+        action="store_false",
+        default=DEFAULT,
+        help="a vocabulary of k-means clusters only, without the straight stop anchors",
+    )
+    tr.add_argument(
         "--progress-reference",
         choices=("best", "expert"),
         default=DEFAULT,

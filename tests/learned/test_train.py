@@ -13,6 +13,7 @@ from learned.checkpoint import WEIGHTS_NAME, load_cached_model, load_checkpoint,
 from learned.collection import load_collection
 from learned.dataset import LABEL_KEYS, TrainingSet
 from learned.train import TrainConfig, train
+from learned.vocabulary import stop_anchors
 from planner.branches import ControlDecoderPolicy, DiffusionRandomPolicy, TrajectoryPIDPolicy
 from sim.runner import run_episode
 
@@ -22,7 +23,7 @@ def tiny_config(**overrides) -> TrainConfig:
         steps=6,
         batch_size=16,
         traj_batch_size=8,
-        vocab_size=16,
+        vocab_size=40,  # 14 k-means clusters and the 26 stop anchors
         d_model=32,
         threads=1,
         log_every=2,
@@ -44,8 +45,12 @@ def test_checkpoint_holds_config_weights_and_provenance(checkpoint, collection):
     _, manifest = collection
     state, record = load_checkpoint(checkpoint)
     assert record["data"]["content_hash"] == manifest["content_hash"]
-    assert record["vocab_size"] == 16 and record["model"]["encoder"]["d_model"] == 32
-    assert state["pi_traj.anchors"].shape == (16, 6, 2)
+    assert record["vocab_size"] == 40 and record["model"]["encoder"]["d_model"] == 32
+    assert state["pi_traj.anchors"].shape == (40, 6, 2)
+    assert record["train"]["stop_anchors"] is True
+    anchors = state["pi_traj.anchors"].numpy()
+    for stop in stop_anchors():  # the vocabulary can wait at a line
+        assert np.abs(anchors - stop).max(axis=(1, 2)).min() < 1e-6
     assert any(k.startswith("encoder.normalizer.") for k in state)
     model, _ = load_model(checkpoint)
     assert not model.training
@@ -61,7 +66,12 @@ def test_same_seed_same_weights(collection, tmp_path, checkpoint):
     for key in a:
         torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=key)
     # seed 1 holds out the longer episode: fewer trajectories left for k-means
-    other = train(data_dir, tmp_path / "other", tiny_config(seed=1, vocab_size=8), progress=False)
+    other = train(
+        data_dir,
+        tmp_path / "other",
+        tiny_config(seed=1, vocab_size=8, stop_anchors=False),
+        progress=False,
+    )
     c, _ = load_checkpoint(other)
     assert any(not torch.equal(a[k], c[k]) for k in a if k.startswith("pi_ctrl."))
 
@@ -188,7 +198,7 @@ def test_labels_cached_per_data_and_vocabulary(checkpoint):
     cached = list((checkpoint / "work").glob("labels-*.npz"))
     assert len(cached) == 1
     with np.load(cached[0]) as data:
-        assert set(LABEL_KEYS) <= set(data.files) and data["anchors"].shape == (16, 6, 2)
+        assert set(LABEL_KEYS) <= set(data.files) and data["anchors"].shape == (40, 6, 2)
 
 
 def test_openloop_report(checkpoint, collection):
@@ -233,7 +243,7 @@ def test_score_calibration_matches_a_direct_count(checkpoint, collection):
     data_dir, _ = collection
     model, _ = load_model(checkpoint)
     arrays = load_collection(data_dir)[0]
-    labels = {k: np.ones((arrays["step"].shape[0], 16), dtype=np.float32) for k in LABEL_KEYS}
+    labels = {k: np.ones((arrays["step"].shape[0], 40), dtype=np.float32) for k in LABEL_KEYS}
     labels["no_collision"][:, ::2] = 0.0  # every even anchor collides
     data = TrainingSet(arrays, labels)
     result = train_mod.calibrate_score_weights(model, data)
@@ -316,7 +326,9 @@ def test_vocabulary_is_fitted_on_the_training_episodes_only(checkpoint, collecti
     assert val_idx.size > 0
     state, record = load_checkpoint(checkpoint)
     assert record["vocabulary_fit"] == "train"
-    expected = build_vocabulary(arrays["traj"][train_idx], config.vocab_size, seed=config.seed)
+    expected = build_vocabulary(
+        arrays["traj"][train_idx], config.vocab_size, seed=config.seed, extra=stop_anchors()
+    )
     np.testing.assert_array_equal(state["pi_traj.anchors"].numpy(), expected)
 
 

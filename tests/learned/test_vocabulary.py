@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from learned.vocabulary import anchor_headings, build_vocabulary
+from learned.vocabulary import STOP_DECEL, anchor_headings, build_vocabulary, stop_anchors
 
 
 def expert_like(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -97,3 +97,28 @@ def test_anchor_headings_start_from_the_ego_pose() -> None:
     np.testing.assert_allclose(head[2], [half, half, half, math.pi, math.pi, -half], atol=1e-6)
     with pytest.raises(ValueError, match="shape"):
         anchor_headings(np.zeros((3, 6)))
+
+
+def test_stop_anchors_brake_evenly_to_their_distance_and_join_the_vocabulary() -> None:
+    stops = stop_anchors()
+    assert stops.shape == (26, 6, 2) and np.all(stops[..., 1] == 0.0)
+    for anchor in stops:
+        x = anchor[:, 0].astype(float)
+        assert np.all(np.diff(x) >= -1e-6)  # never backwards
+        # constant deceleration: second differences of the moving part are equal
+        moving = np.flatnonzero(np.diff(x) > 1e-4)
+        if moving.size >= 3:
+            second = np.diff(np.concatenate([[0.0], x]))[: moving[-1]]
+            decel = -np.diff(second) / 0.25
+            assert np.ptp(decel) < 1e-3 and STOP_DECEL[0] - 1e-6 <= decel[0] <= STOP_DECEL[1]
+    # anchors that are at rest 9, 12 and 16 m ahead by the horizon's end (a line at 20 m is
+    # beyond a comfortable stop within 3 s: they slow towards it)
+    ends = {round(float(a[-1, 0]), 3) for a in stops}
+    assert {9.0, 12.0, 16.0} <= ends, ends
+    traj = expert_like(np.random.default_rng(4), 800)
+    vocabulary = build_vocabulary(traj, size=64, seed=1, extra=stops)
+    assert vocabulary.shape == (64, 6, 2)
+    for anchor in stops:
+        assert np.abs(vocabulary - anchor).max(axis=(1, 2)).min() < 1e-6
+    with pytest.raises(ValueError, match="leave no cluster"):
+        build_vocabulary(traj, size=26, extra=stops)

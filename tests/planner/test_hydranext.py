@@ -47,6 +47,7 @@ def tiny_config() -> TrainConfig:
         batch_size=16,
         traj_batch_size=8,
         vocab_size=16,
+        stop_anchors=False,
         d_model=32,
         threads=1,
         log_every=2,
