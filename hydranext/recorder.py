@@ -32,6 +32,7 @@ from learned.schema import (
 )
 from sim.observation import Observation, ObservationBuilder
 from sim.policy import EpisodeContext, Policy, PolicyOutput
+from sim.situations import situation
 
 
 @dataclass(frozen=True)
@@ -84,6 +85,7 @@ class _Step:
     world: dict[int, tuple[float, float, float]]
     label_lanes: tuple[np.ndarray, np.ndarray, np.ndarray]
     label_route: np.ndarray
+    situation: int = 0
 
 
 @dataclass
@@ -164,7 +166,10 @@ class RecordingPolicy(Policy):
         self._route_s = s0
         ahead = s0 + LABEL_ROUTE_SPACING * np.arange(LABEL_ROUTE_POINTS)
         label_route = world_to_ego(route.position_at(ahead), pose)
-        self.log.steps.append(_Step(observation, clean, perturbed, keys, world, lanes, label_route))
+        where = situation(core, s0, float(ego.speed))
+        self.log.steps.append(
+            _Step(observation, clean, perturbed, keys, world, lanes, label_route, where)
+        )
 
 
 def episode_samples(
@@ -249,6 +254,7 @@ def episode_samples(
             "agent_future_mask": agent_mask,
             "ego_state_world": obs.ego_state,
             "scenario": scenario_index,
+            "situation": step.situation,
             "seed": seed,
             "step": t,
         }

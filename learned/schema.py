@@ -13,7 +13,8 @@ import numpy as np
 
 from sim.observation import AGENT_FEATURES, EGO_FEATURES, LANE_FEATURES, ObservationConfig
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+"""2: samples hold their junction ``situation``."""
 
 POLICY_DT = 0.1
 """Period of the closed loop and of the 10 Hz sequences [s]."""
@@ -92,6 +93,7 @@ def sample_fields(obs: ObservationConfig | None = None) -> dict[str, Field]:
         "ego_state_world": Field((4,), "float64", "ego x, y, yaw, v in the world frame"),
         # ---- bookkeeping
         "scenario": Field((), "int16", "index into sim.scenarios.DATA_IDS"),
+        "situation": Field((), "int8", "index into sim.situations.SITUATIONS"),
         "seed": Field((), "int64", "episode reset seed"),
         "step": Field((), "int32", "policy step within the episode"),
     }

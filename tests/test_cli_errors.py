@@ -47,6 +47,8 @@ BAD = [
     (["bench", "throughput", "--policy", "nonsense"], "nonsense"),
     (["bench", "sim", "--policies", "nonsense"], "nonsense"),
     (["figures", "--seed", "-3", "--out", "{tmp}/f"], "-3"),
+    (["data-stats", "--data", "/no/such"], "/no/such"),
+    (["collect", "--scenarios", "parking-v0", "--seeds", "1", "--out", "{tmp}/c"], "parking"),
 ]
 
 

@@ -56,6 +56,7 @@ def checkpoint_facts(directory) -> dict:
         "data_seeds": record["data"].get("seeds"),
         "brake_threshold": model_cfg["ctrl"]["brake_threshold"],
         "score_weights": model_cfg["traj"]["score"],
+        "input_ranges": bool(model.encoder.normalizer.range_fitted),
         "train": record.get("train", {}),
     }
 
@@ -84,6 +85,12 @@ def run(args: argparse.Namespace) -> int:
         f"content hash {facts['data_content_hash'][:12]}",
         f"brake threshold   {facts['brake_threshold']} (calibrated)",
         f"score weights     {facts['score_weights']}",
+        "input ranges      "
+        + (
+            "kept (report.md lists inputs outside them)"
+            if facts["input_ranges"]
+            else "not kept (trained before the normaliser kept them)"
+        ),
         f"recipe            {train.get('steps')} steps, batch {train.get('batch_size')}, "
         f"lr {train.get('lr')}, seed {train.get('seed')}",
     ]

@@ -300,3 +300,32 @@ def test_stock_environments_are_collected_in_randomised_configurations(tmp_path)
     defaults = CollectConfig(scenarios=(env_id,), seeds=(seed,), randomise_stock=False)
     assert defaults.env_config(env_id, seed) == {}
     assert CollectConfig.from_json(config.to_json()) == config
+
+
+def test_samples_hold_their_junction_situation_and_data_stats_counts_them(collection, tmp_path):
+    import types
+
+    from hydranext.cli import main
+    from hydranext.data_stats import sample_counts
+    from sim.situations import SITUATIONS, situation
+
+    zone = types.SimpleNamespace(conflict_zone_s=(100.0, 120.0))
+    assert SITUATIONS[situation(zone, 50.0, 8.0)] == "free"
+    assert SITUATIONS[situation(zone, 80.0, 8.0)] == "approaching"
+    assert SITUATIONS[situation(zone, 97.0, 0.1)] == "waiting"
+    assert SITUATIONS[situation(zone, 110.0, 3.0)] == "crossing"
+    assert SITUATIONS[situation(zone, 121.0, 3.0)] == "free"
+    assert SITUATIONS[situation(types.SimpleNamespace(), 110.0, 3.0)] == "free"
+
+    data_dir, manifest = collection
+    arrays, _ = load_collection(data_dir)
+    counts = sample_counts(arrays)
+    row = counts["scenarios"][SCENARIO]
+    assert counts["samples"] == row["total"] == manifest["samples"]
+    assert row.get("approaching", 0) > 0 and row.get("crossing", 0) > 0
+    assert "ring_entry" not in row  # the yield junction is no roundabout
+    assert counts["groups"]["traffic_signs"] == row
+    out = tmp_path / "counts.json"
+    assert main(["data-stats", "--data", str(data_dir), "--json", str(out)]) == 0
+    assert json.loads(out.read_text()) == counts
+    assert main(["data-stats", "--data", str(tmp_path / "none")]) == 2
