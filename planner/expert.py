@@ -75,7 +75,8 @@ class ExpertConfig:
         Progress counts the distance driven plus the final speed times this [s].
     go_bonus : float
         Added to the score of the junction's "go" proposals (brisk, behind traffic going the
-        route's way only) once the gap check has let the ego go.
+        route's way only) once the gap check has let the ego go; while one of them is safe
+        (no collision, on the road), only they are chosen from.
     stop_speed : float
         A chosen proposal whose speed falls below this within the horizon is a stop (behind a
         standing obstacle, or at a stop line): its first step's deceleration is applied
@@ -421,8 +422,11 @@ class ExpertPolicy(Policy):
         ) / sum(w)
         scores = terms["no_collision"] * terms["drivable"] * weighted
         if self.junction.state in ("go", "committed"):
-            # the gap check drove this profile through the junction: keep to it while safe
-            scores = scores + cfg.go_bonus * is_go * (scores > 0)
+            # the gap check drove this profile through the junction: keep to it while safe (a
+            # slower profile that scores better leaves the ego in front of priority traffic
+            # longer than the check assumed, and that traffic brakes for it)
+            safe_go = is_go & (scores > 0)
+            scores = np.where(safe_go, scores + cfg.go_bonus, 0.0) if safe_go.any() else scores
         if self._last_target is not None:
             scores = scores + cfg.hysteresis * (np.abs(lat - self._last_target) < 0.05) * (
                 scores > 0

@@ -40,6 +40,9 @@ import numpy as np
 from planner.local_path import RouteTables
 from sim.infractions import priority_vehicles
 
+ROLLING_SPEED = 1.0
+"""Below this speed [m/s] the ego is waiting at the line (``JunctionConfig.zone_brake``)."""
+
 
 @dataclass(frozen=True)
 class JunctionConfig:
@@ -92,6 +95,19 @@ class JunctionConfig:
         negative: never.
     radius : float
         Vehicles farther than this from the ego are left out of the copy [m].
+    clearance, time_gap : float
+        A go that puts the ego, inside the zone, less than ``clearance + time_gap * v`` [m, s]
+        ahead of a priority vehicle moving at ``v`` (within ``band`` of its heading line) is
+        refused as ``"yield"`` (scaled like the margins): that vehicle is about to brake hard,
+        as it did in the roundabout's failures to yield that the braking test alone let go.
+    zone_brake : float
+        A go whose profile brakes harder than this inside the zone (it entered close behind
+        a priority vehicle it then follows) is refused as ``"brake"``: the expert's own
+        proposals brake harder still there (their collision check is stricter than IDM), and
+        the priority vehicle behind it has to brake for it [m/s^2]. Only for an ego still
+        rolling (at least ``ROLLING_SPEED``) with the full margins: from a standstill at the
+        line the profile brakes for the car that has just crossed in front of it, which
+        clears before the ego gets there; 0 or less: never.
     """
 
     reach: float = 25.0
@@ -114,6 +130,9 @@ class JunctionConfig:
     relax_scale: float = 0.5
     patience_s: float = -1.0
     radius: float = 120.0
+    zone_brake: float = 1.5
+    clearance: float = 5.0
+    time_gap: float = 1.0
 
 
 def _steering_for(curvature: float, wheelbase: float) -> float:
@@ -159,8 +178,9 @@ def simulate_go(
     Returns
     -------
     str or None
-        ``"collision"``, ``"yield"`` (a priority vehicle braked hard for the ego), ``"late"``
-        (still in the zone at the horizon), or ``None``.
+        ``"collision"``, ``"yield"`` (a priority vehicle braked hard for the ego), ``"brake"``
+        (the ego brakes harder than ``config.zone_brake`` in the zone), ``"late"`` (still in
+        the zone at the horizon), or ``None``.
     """
     cfg = config
     zone = env.conflict_zone_s
@@ -178,6 +198,8 @@ def simulate_go(
     reach = cfg.reach + scale * cfg.reach_margin
     band = cfg.band + scale * cfg.band_margin
     threshold = cfg.yield_decel - scale * cfg.decel_margin
+    rolling = float(v0) >= ROLLING_SPEED and scale >= 1.0
+    brake_limit = cfg.zone_brake if cfg.zone_brake > 0.0 and rolling else math.inf
     wheelbase = float(getattr(ego, "LENGTH", 5.0))
     dt = cfg.dt
     tables = tables if tables is not None else RouteTables(route)
@@ -201,6 +223,8 @@ def simulate_go(
                 star = 2.0 + 1.5 * v + v * (v - along) / (2.0 * math.sqrt(cfg.accel * 3.0))
                 accel = min(accel, cfg.accel * (1.0 - (v / target) ** 4 - (star / gap) ** 2))
         accel = max(accel, -5.0)
+        if yielding and zone[0] <= s <= zone[1] and accel < -brake_limit:
+            return "brake"
         v_next = max(v + accel * dt, 0.0)
         s_next = s + 0.5 * (v + v_next) * dt
         curvature = (float(tables.heading_at(s_next + 1.0)) - heading + math.pi) % (
@@ -223,13 +247,15 @@ def simulate_go(
             for other in road.vehicles:
                 if id(other) not in watched or prev.get(id(other), 0.0) < cfg.yield_min_speed:
                     continue
-                if (prev[id(other)] - float(other.speed)) / dt <= threshold:
-                    continue
                 c, sn = math.cos(other.heading), math.sin(other.heading)
                 off = ego.position - other.position
                 ahead = c * off[0] + sn * off[1]
-                if 0.0 < ahead < reach and abs(-sn * off[0] + c * off[1]) < band:
+                if not (0.0 < ahead < reach and abs(-sn * off[0] + c * off[1]) < band):
+                    continue
+                if (prev[id(other)] - float(other.speed)) / dt > threshold:
                     return "yield"
+                if ahead < scale * (cfg.clearance + cfg.time_gap * float(other.speed)):
+                    return "yield"  # in front of it within its time gap: it must brake soon
         if s > zone[1]:
             return None
         prev = {id(o): float(o.speed) for o in road.vehicles}

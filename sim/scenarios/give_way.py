@@ -68,7 +68,7 @@ class RoundaboutEntryEnv(ScenarioEnv, RoundaboutEnv):
         network = self.road.network
         outer = {(a, b): 1 for a, b in zip(RING_NODES[:-1], RING_NODES[1:], strict=True)}
         lanes = lanes_along_path(network, "ser", "nxr", outer)
-        route = Route(network, lanes, goal_lane=(("nxs", "nxr", 0), 20.0))
+        route = Route(network, lanes, goal_lane=(("nxs", "nxr", 0), 10.0))
         self.conflict_zone_s = (
             route.s_of_lane(("ses", "se", 0), 10.0),
             route.s_of_lane(("se", "ex", 1), 10.0),
@@ -86,7 +86,7 @@ class RoundaboutEntryEnv(ScenarioEnv, RoundaboutEnv):
         raise ValueError("upstream distance exceeds the ring")
 
     def _make_vehicles(self) -> None:
-        ego = self._add_ego(("ser", "ses", 0), float(self.np_random.uniform(85.0, 95.0)), 8.0)
+        ego = self._add_ego(("ser", "ses", 0), float(self.np_random.uniform(97.0, 105.0)), 8.0)
         ego.path = LanePath(self.road.network, self.route.lane_indices)
         exits = ("exr", "nxr", "wxr", "sxr")
         upstream = float(self.np_random.uniform(10.0, 30.0))
@@ -101,7 +101,7 @@ class RoundaboutEntryEnv(ScenarioEnv, RoundaboutEnv):
             vehicle.randomize_behavior()
             setup(vehicle)
             self.road.vehicles.append(vehicle)
-            upstream += float(self.np_random.uniform(12.0, 28.0))
+            upstream += float(self.np_random.uniform(15.0, 32.0))
 
     def _on_simulation_step(self, dt: float) -> None:
         def leaving(vehicle: RingVehicle) -> bool:
