@@ -134,6 +134,10 @@ class RecordingPolicy(Policy):
         self._burst_left = max(1, int(round(self.rng.uniform(*p.duration) / dt)))
         self._offset = self.rng.uniform(-1.0, 1.0, size=2) * np.array([p.throttle, p.steer])
 
+    def summary(self) -> dict:
+        """Return the driver's end-of-episode summary."""
+        return self.policy.summary()
+
     def act(self, observation: Observation, context: EpisodeContext) -> PolicyOutput:
         """Ask the driver, record, and return the (possibly perturbed) control."""
         out = self.policy.act(observation, context)

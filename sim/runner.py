@@ -189,7 +189,8 @@ class Episode:
         try:
             if self.injector is not None:
                 self.events.append({"step": self.step, "faults": self.injector.summary()})
-            summary = self.policy.summary()
+            summary = getattr(self.policy, "summary", None)  # duck-typed drivers may lack it
+            summary = summary() if callable(summary) else {}
             if summary:
                 self.events.append({"step": self.step, **summary})
             infractions = list(self.monitor.infractions)

@@ -337,7 +337,7 @@ class SnapshotRecorder:
     Parameters
     ----------
     policy : sim.policy.Policy
-        The driver; its ``name``, ``reset`` and ``act`` are passed through.
+        The driver; its ``name``, ``reset``, ``act`` and ``summary`` are passed through.
     keep : callable, optional
         ``keep(step, output) -> bool``; every step by default.
 
@@ -358,6 +358,11 @@ class SnapshotRecorder:
         """Reset the wrapped policy and forget the snapshots."""
         self.snapshots, self._step = [], 0
         self.policy.reset(context)
+
+    def summary(self) -> dict:
+        """Return the wrapped policy's end-of-episode summary (none if it has no ``summary``)."""
+        summary = getattr(self.policy, "summary", None)
+        return summary() if callable(summary) else {}
 
     def act(self, observation: Any, context: Any) -> Any:
         """Ask the wrapped policy, and keep the step if selected."""

@@ -202,3 +202,26 @@ def test_failure_to_yield_is_braking_for_the_ego_not_for_a_nearer_car():
     assert check([car(15.0, 2.0), priority], priority) == ["failure_to_yield"]
     priority = car(0.0, 10.0)
     assert check([car(15.0, 2.0), priority, car(6.0, 3.0)], priority) == []
+
+
+def test_a_driver_without_the_policy_base_runs_and_a_summary_is_recorded_last():
+    """The runner needs only ``reset`` and ``act``; a ``summary`` becomes the last event."""
+
+    class Bare:
+        name = "bare"
+
+        def reset(self, context) -> None:
+            return None
+
+        def act(self, observation, context) -> PolicyOutput:
+            return PolicyOutput(accel=0.0, wheel_angle=0.0)
+
+    plain = run_episode(Bare(), "hydranext/brake-lead-v0", 100_000)
+    assert plain.trace.events == []
+
+    class Summarising(Bare):
+        def summary(self) -> dict:
+            return {"note": {"steps": 3}}
+
+    noted = run_episode(Summarising(), "hydranext/brake-lead-v0", 100_000)
+    assert noted.trace.events == [{"step": noted.trace.controls.shape[0], "note": {"steps": 3}}]
