@@ -49,10 +49,18 @@ class InputRangeMonitor:
 
     def update(self, batch: Mapping[str, Tensor], row: int = 0) -> None:
         """Record one step: row ``row`` of the raw (not yet normalised) model inputs ``batch``."""
+        self.record(self.normalizer.extremes(batch) if self.known else {}, row)
+
+    def record(self, extremes: Mapping[str, tuple[Tensor, Tensor]], row: int = 0) -> None:
+        """Record one step from a batch's per-field extremes (:meth:`FeatureNormalizer.extremes`).
+
+        A batched policy computes the extremes once for all its episodes and gives each
+        episode's monitor its ``row``.
+        """
         self.steps += 1
         if not self.known:
             return
-        for group, (low, high) in self.normalizer.extremes(batch).items():
+        for group, (low, high) in extremes.items():
             fit_low, fit_high, std = self.bounds[group]
             seen_low = low[row].numpy().astype(float)
             seen_high = high[row].numpy().astype(float)

@@ -513,8 +513,10 @@ class HydraNeXtPolicy(ProposalSampling, LearnedPolicy):
         picked = ctrl = props = None
         with torch.inference_mode():
             batch = collate([observation_batch(o) for o in observations])
+            known = lead.input_range.known  # one model (one normaliser) for the whole group
+            extremes = model.encoder.normalizer.extremes(batch) if known else {}
             for row, policy in enumerate(policies):
-                policy.input_range.update(batch, row)
+                policy.input_range.record(extremes, row)
             scene = lead._branch(
                 "encoder", lambda: model.encoder(batch), fallbacks, timings, "encoder"
             )
