@@ -10,14 +10,14 @@ from __future__ import annotations
 import numpy as np
 
 from sim.scenarios import DATA_IDS, SCENARIOS
-from sim.scenarios.stock import stock_spec
+from sim.scenarios.stock_ids import stock_group
 from sim.situations import SITUATIONS
 
 
 def _group(scenario_id: str) -> str:
     if scenario_id in SCENARIOS:
         return SCENARIOS[scenario_id].group
-    return stock_spec(scenario_id, 1.0).group
+    return stock_group(scenario_id)
 
 
 def sample_counts(arrays: dict[str, np.ndarray]) -> dict:

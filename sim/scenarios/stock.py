@@ -42,7 +42,7 @@ from highway_env.vehicle.controller import MDPVehicle
 from sim.route import LaneIndex, Route
 from sim.scenarios.base import reject_unknown_keys, validate_harness_config
 from sim.scenarios.spec import ScenarioSpec
-from sim.scenarios.stock_ids import DEFAULT_TIME_LIMIT_S, GROUPS, check_supported, family
+from sim.scenarios.stock_ids import DEFAULT_TIME_LIMIT_S, check_supported, family, stock_group
 from sim.scenarios.vehicles import EgoVehicle
 
 ACTION_TESTING_REWARDS = ("merge", "roundabout")
@@ -69,7 +69,7 @@ def stock_spec(env_id: str, time_limit_s: float) -> ScenarioSpec:
     entry = gym.registry[env_id].entry_point
     return ScenarioSpec(
         id=env_id,
-        group=GROUPS.get(family(env_id), "overtaking"),
+        group=stock_group(env_id),
         description=f"highway-env's own {env_id}, stock traffic and time limit",
         time_limit_s=float(time_limit_s),
         entry_point=str(entry),

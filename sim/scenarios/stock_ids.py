@@ -58,6 +58,11 @@ def family(env_id: str) -> str:
     return name
 
 
+def stock_group(env_id: str) -> str:
+    """Return the ability group a stock id counts in (:data:`GROUPS`; overtaking otherwise)."""
+    return GROUPS.get(family(env_id), "overtaking")
+
+
 def is_stock(env_id: str) -> bool:
     """Return whether ``env_id`` is a registered highway-env environment."""
     return env_id in stock_ids()
