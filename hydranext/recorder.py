@@ -25,11 +25,13 @@ from learned.schema import (
     LABEL_LANES,
     LABEL_ROUTE_POINTS,
     LABEL_ROUTE_SPACING,
+    NO_CONFLICT_ZONE,
     POLICY_DT,
     TRAJ_DT,
     TRAJ_STEPS,
     sample_fields,
 )
+from sim.infractions import priority_vehicles
 from sim.observation import Observation, ObservationBuilder
 from sim.policy import EpisodeContext, Policy, PolicyOutput
 from sim.situations import situation
@@ -86,6 +88,8 @@ class _Step:
     label_lanes: tuple[np.ndarray, np.ndarray, np.ndarray]
     label_route: np.ndarray
     situation: int = 0
+    conflict_zone: tuple[float, float] = (NO_CONFLICT_ZONE, NO_CONFLICT_ZONE)
+    agent_priority: np.ndarray | None = None
 
 
 @dataclass
@@ -171,9 +175,35 @@ class RecordingPolicy(Policy):
         ahead = s0 + LABEL_ROUTE_SPACING * np.arange(LABEL_ROUTE_POINTS)
         label_route = world_to_ego(route.position_at(ahead), pose)
         where = situation(core, s0, float(ego.speed))
+        zone, priority = _right_of_way(core, route, s0, keys)
         self.log.steps.append(
-            _Step(observation, clean, perturbed, keys, world, lanes, label_route, where)
+            _Step(
+                observation,
+                clean,
+                perturbed,
+                keys,
+                world,
+                lanes,
+                label_route,
+                where,
+                zone,
+                priority,
+            )
         )
+
+
+def _right_of_way(env, route, s0: float, keys: list[int]) -> tuple[tuple[float, float], np.ndarray]:
+    """Return the conflict zone from the ego (route arc lengths) and the agent slots with priority.
+
+    Without a conflict zone the zone is ``NO_CONFLICT_ZONE`` twice and no agent has priority.
+    """
+    priority = np.zeros(len(keys), dtype=bool)
+    zone = getattr(env, "conflict_zone_s", None)
+    if zone is None:
+        return (NO_CONFLICT_ZONE, NO_CONFLICT_ZONE), priority
+    ids = {id(v) for v in priority_vehicles(env.road, env.ego, route, zone)}
+    priority[:] = [key in ids for key in keys]
+    return (float(zone[0]) - s0, float(zone[1]) - s0), priority
 
 
 def episode_samples(
@@ -259,6 +289,12 @@ def episode_samples(
             "ego_state_world": obs.ego_state,
             "scenario": scenario_index,
             "situation": step.situation,
+            "conflict_zone": step.conflict_zone,
+            "agent_priority": (
+                step.agent_priority
+                if step.agent_priority is not None
+                else np.zeros(len(step.agent_keys), dtype=bool)
+            ),
             "seed": seed,
             "step": t,
         }

@@ -13,8 +13,10 @@ import numpy as np
 
 from sim.observation import AGENT_FEATURES, EGO_FEATURES, LANE_FEATURES, ObservationConfig
 
-SCHEMA_VERSION = 2
-"""2: samples hold their junction ``situation``."""
+NO_CONFLICT_ZONE = 1.0e4
+"""``conflict_zone`` of a sample without one [m]: far beyond any anchor."""
+SCHEMA_VERSION = 3
+"""2: samples hold their junction ``situation``; 3: ``conflict_zone``, ``agent_priority``."""
 
 POLICY_DT = 0.1
 """Period of the closed loop and of the 10 Hz sequences [s]."""
@@ -90,6 +92,10 @@ def sample_fields(obs: ObservationConfig | None = None) -> dict[str, Field]:
         "label_route": Field((LABEL_ROUTE_POINTS, 2), "float32", "route from the ego, 3 m apart"),
         "agent_future": Field((k, FUTURE_STEPS, 3), "float32", "agent x, y, yaw at 0.1 .. 3.0 s"),
         "agent_future_mask": Field((k, FUTURE_STEPS), "bool", "agent exists at that time"),
+        "agent_priority": Field((k,), "bool", "agent has right of way over the ego"),
+        "conflict_zone": Field(
+            (2,), "float32", "route arc length from the ego to the conflict zone's start, end [m]"
+        ),
         "ego_state_world": Field((4,), "float64", "ego x, y, yaw, v in the world frame"),
         # ---- bookkeeping
         "scenario": Field((), "int16", "index into sim.scenarios.DATA_IDS"),
