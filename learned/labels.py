@@ -53,6 +53,11 @@ speed_limit
     0 if a segment of the anchor is faster than the posted limit where it ends (the nearest
     label-lane point's ``speed_limit``) by more than ``speed_tolerance``, unless the anchor is
     slowing at ``speed_decel`` or harder from the ego's speed; see :mod:`learned.speed_labels`.
+right_of_way
+    0 if the anchor, inside the sample's conflict zone, is somewhere that a priority agent's
+    logged future reaches (within ``yield_radius``) 0 to ``yield_gap`` seconds later: it
+    enters the zone while a priority vehicle is within its time gap; see
+    :mod:`learned.right_of_way_labels`.
 
 Computation
 -----------
@@ -86,12 +91,13 @@ import numpy as np
 import torch
 
 from dynamics.geometry import boxes_overlap
-from learned.schema import FUTURE_STEPS, POLICY_DT, TRAJ_DT, TRAJ_STEPS
+from learned.right_of_way_labels import right_of_way_labels
+from learned.schema import FUTURE_STEPS, LABEL_ROUTE_SPACING, POLICY_DT, TRAJ_DT, TRAJ_STEPS
 from learned.speed_labels import speed_limit_labels
 from learned.vocabulary import anchor_headings
 from sim.observation import AGENT_FEATURES, EGO_FEATURES, LANE_FEATURES
 
-LABEL_KEYS = ("no_collision", "lane_keeping", "progress", "speed_limit")
+LABEL_KEYS = ("no_collision", "lane_keeping", "progress", "speed_limit", "right_of_way")
 """The keys of :func:`metric_labels`' result."""
 LABEL_INPUTS = (
     "ego",
@@ -104,6 +110,8 @@ LABEL_INPUTS = (
     "label_lane_mask",
     "label_lane_width",
     "label_route",
+    "conflict_zone",
+    "agent_priority",
 )
 """The sample fields :func:`metric_labels` reads."""
 PROGRESS_REFERENCES = ("best", "expert")
@@ -147,6 +155,11 @@ class LabelConfig:
         0.1 for 1 s; the label is stricter so that a passing anchor stays clear of it).
     speed_decel : float
         Deceleration [m/s^2] that excuses an anchor above the limit (it is slowing down).
+    yield_gap : float
+        Largest post-encroachment time [s] with a priority agent that fails right of way.
+    yield_radius : float
+        Distance [m] between the ego's point and a priority agent's centre that counts as the
+        same place (right of way).
     """
 
     ego_length: float = 5.0
@@ -159,6 +172,8 @@ class LabelConfig:
     speed_tolerance: float = 0.05
     speed_decel: float = 3.0
     progress_reference: str = "best"
+    yield_gap: float = 2.0
+    yield_radius: float = 2.5
 
     def __post_init__(self) -> None:
         if self.progress_reference not in PROGRESS_REFERENCES:
@@ -184,8 +199,9 @@ class LabelConfig:
             raise ValueError(
                 f"max_heading_error must be in (0, pi], got {self.max_heading_error!r}"
             )
-        if self.speed_decel <= 0:
-            raise ValueError(f"speed_decel must be positive, got {self.speed_decel!r}")
+        for name in ("speed_decel", "yield_gap", "yield_radius"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}")
         if not 0 <= self.progress_ratio <= 1:
             raise ValueError(f"progress_ratio must be in [0, 1], got {self.progress_ratio!r}")
 
@@ -218,6 +234,8 @@ def _check_arrays(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         "label_lane_mask": ("S", "M", "P"),
         "label_lane_width": ("S", "M", "P"),
         "label_route": ("S", "R", 2),
+        "conflict_zone": ("S", 2),
+        "agent_priority": ("S", "K"),
     }
     sizes: dict[str, int] = {}
     for name, spec in expected.items():
@@ -234,7 +252,7 @@ def _check_arrays(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
                 f"metric_labels: field {name!r} has shape {arr.shape}, expected {spec} "
                 f"with sizes so far {sizes}"
             )
-        if name.endswith("mask"):
+        if name.endswith("mask") or name == "agent_priority":
             if arr.dtype.kind not in "biu":
                 raise ValueError(f"metric_labels: field {name!r} must be boolean, got {arr.dtype}")
             out[name] = arr.astype(bool)
@@ -687,8 +705,8 @@ def metric_labels(
     Returns
     -------
     dict of str to ndarray
-        ``"no_collision"``, ``"lane_keeping"``, ``"progress"`` and ``"speed_limit"``, each
-        float32 of shape ``(S, V)``, 1.0 = good.
+        ``"no_collision"``, ``"lane_keeping"``, ``"progress"``, ``"speed_limit"`` and
+        ``"right_of_way"``, each float32 of shape ``(S, V)``, 1.0 = good.
 
     Raises
     ------
@@ -739,6 +757,17 @@ def metric_labels(
                 arr["label_lane_mask"],
                 cfg.speed_tolerance,
                 cfg.speed_decel,
+            )
+            out["right_of_way"][:] = right_of_way_labels(
+                anchor_states_10hz(a)[0],
+                arr["conflict_zone"],
+                arr["label_route"],
+                LABEL_ROUTE_SPACING,
+                arr["agent_future"],
+                arr["agent_mask"][..., None] & arr["agent_future_mask"],
+                arr["agent_priority"],
+                cfg.yield_gap,
+                cfg.yield_radius,
             )
     finally:
         torch.set_num_threads(previous)

@@ -31,6 +31,7 @@ METRIC_WEIGHT = {
     "lane_keeping": "lane",
     "progress": "progress",
     "speed_limit": "speed",
+    "right_of_way": "right_of_way",
 }
 """Metric head -> its field of :class:`LossWeights` (and its key in the components)."""
 
@@ -41,7 +42,7 @@ class LossWeights:
 
     Parameters
     ----------
-    imi, col, lane, progress, speed : float
+    imi, col, lane, progress, speed, right_of_way : float
         Imitation and metric-distillation weights of pi_traj (``speed``: the speed-limit head).
     brake, throttle, steer : float
         pi_ctrl weights.
@@ -58,6 +59,7 @@ class LossWeights:
     lane: float = 1.0
     progress: float = 1.0
     speed: float = 1.0
+    right_of_way: float = 1.0
     brake: float = 5.0
     throttle: float = 1.0
     steer: float = 1.0

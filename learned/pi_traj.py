@@ -29,7 +29,7 @@ from learned.encoder import (
 )
 from learned.schema import TRAJ_STEPS
 
-METRIC_HEADS = ("no_collision", "lane_keeping", "progress", "speed_limit")
+METRIC_HEADS = ("no_collision", "lane_keeping", "progress", "speed_limit", "right_of_way")
 """Metric heads, in output order; each logit is the log-odds that the anchor passes the metric."""
 LEGACY_METRIC_HEADS = METRIC_HEADS[:3]
 """The heads of a checkpoint whose config names none (written before ``speed_limit``)."""
@@ -48,6 +48,7 @@ class ScoreWeights:
     lane_keeping: float = 0.1
     progress: float = 0.1
     speed_limit: float = 0.1
+    right_of_way: float = 0.1
 
     def __post_init__(self) -> None:
         for name, value in asdict(self).items():

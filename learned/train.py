@@ -123,7 +123,8 @@ class TrainConfig:
         acceleration, yaw rate and wheel angle, as checkpoints before this option read).
     metrics : tuple of str
         pi_traj's metric heads, a subset of :data:`learned.pi_traj.METRIC_HEADS` in its order
-        (all four by default; the first three are the checkpoints before ``speed_limit``).
+        (all five by default; the first three are the checkpoints before ``speed_limit``, the
+        first four those before ``right_of_way``).
     progress_reference : {"best", "expert"}
         What the progress label measures against (:class:`learned.labels.LabelConfig`).
     allow_held_out : bool

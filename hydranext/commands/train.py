@@ -68,7 +68,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--metrics",
         default=DEFAULT,
         help="pi_traj's metric heads, comma-separated, in this order (default: "
-        "no_collision,lane_keeping,progress,speed_limit)",
+        "no_collision,lane_keeping,progress,speed_limit,right_of_way)",
     )
     tr.add_argument(
         "--ego-status",

@@ -15,6 +15,7 @@ from learned.labels import (
     anchor_states_10hz,
     metric_labels,
 )
+from learned.schema import NO_CONFLICT_ZONE
 
 K, M, P, R = 4, 5, 12, 40
 
@@ -211,6 +212,8 @@ def empty_arrays(s: int = 1) -> dict[str, np.ndarray]:
         "label_lane_mask": np.zeros((s, M, P), bool),
         "label_lane_width": np.zeros((s, M, P), np.float32),
         "label_route": route,
+        "conflict_zone": np.full((s, 2), NO_CONFLICT_ZONE, np.float32),
+        "agent_priority": np.zeros((s, K), bool),
     }
 
 

@@ -80,13 +80,15 @@ def test_trajectory_loss_terms():
     torch.testing.assert_close(parts["col"], bce)
     expected = w.imi * imi + w.col * parts["col"] + w.lane * parts["lane"]
     expected = expected + w.progress * parts["progress"] + w.speed * parts["speed"]
+    expected = expected + w.right_of_way * parts["right_of_way"]
     torch.testing.assert_close(total, expected)
     # a decoder with the legacy heads only needs (and uses) their labels
     legacy = {k: outputs[k] for k in ("imitation", *METRIC_HEADS[:3])}
     legacy_labels = {k: labels[k] for k in METRIC_HEADS[:3]}
     total3, parts3 = trajectory_loss(legacy, anchors, traj, legacy_labels, w)
     assert "speed" not in parts3
-    torch.testing.assert_close(total3, expected - w.speed * parts["speed"])
+    only3 = expected - w.speed * parts["speed"] - w.right_of_way * parts["right_of_way"]
+    torch.testing.assert_close(total3, only3)
     # without labels only the imitation term
     total2, parts2 = trajectory_loss(outputs, anchors, traj, None, w)
     assert set(parts2) == {"imi"}

@@ -297,7 +297,12 @@ def test_traj_score_formula_and_weights():
         expected = expected + 0.1 * torch.log(torch.sigmoid(out[name]))
     torch.testing.assert_close(traj.score(out), expected)
     only_imi = ScoreWeights(
-        imitation=1.0, no_collision=0.0, lane_keeping=0.0, progress=0.0, speed_limit=0.0
+        imitation=1.0,
+        no_collision=0.0,
+        lane_keeping=0.0,
+        progress=0.0,
+        speed_limit=0.0,
+        right_of_way=0.0,
     )
     index, _ = traj.select(out, only_imi)
     torch.testing.assert_close(index, out["imitation"].argmax(-1))
