@@ -21,7 +21,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="train pi_traj, pi_ctrl and pi_dp on a collection",
         description="Train the three branches; options left out take learned.train.TrainConfig's "
         "defaults (5000 steps, batch 128 with 32 for pi_traj, lr 1e-3, 1024 anchors, width 64, "
-        "seed 0, one thread, pi_ctrl 2 Hz, pi_dp 10 Hz, all four metric heads).",
+        "seed 0, one thread, pi_ctrl 2 Hz, pi_dp 10 Hz, all five metric heads).",
     )
     tr.add_argument(
         "--data",
