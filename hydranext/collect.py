@@ -28,7 +28,13 @@ from tqdm.auto import tqdm
 
 from hydranext.recorder import PerturbationConfig, RecordingPolicy, episode_samples
 from learned.collection import CODE_VERSION, MANIFEST, content_hash, load_shard, shard_name
-from learned.schema import SCHEMA_VERSION, sample_fields, validate_sample_arrays
+from learned.schema import (
+    FUTURE_STEPS,
+    POLICY_DT,
+    SCHEMA_VERSION,
+    sample_fields,
+    validate_sample_arrays,
+)
 from planner.registry import make_policy, parse_policy_name
 from sim.files import atomic_write, atomic_write_text, file_sha256
 from sim.runner import run_episode
@@ -36,6 +42,11 @@ from sim.scenarios import DATA_IDS, SCENARIOS
 from sim.scenarios.stock_ids import check_supported, is_stock
 from sim.scenarios.stock_random import randomised_config
 from sim.seeds import HELD_OUT, check_seeds
+
+ARRIVAL_RUNOUT_S = FUTURE_STEPS * POLICY_DT
+"""How long a project scenario's episode runs on past its goal while collecting [s]: a step
+becomes a sample only with this much logged future, so without it the last 3 s before the goal
+(the roundabout's exit turn) are never in the data."""
 
 
 @dataclass(frozen=True)
@@ -114,8 +125,15 @@ class CollectConfig:
         return [eps[i : i + n] for i in range(0, len(eps), n)]
 
     def env_config(self, scenario_id: str, seed: int) -> dict:
-        """Return the environment config keys of one episode (empty for the project's)."""
-        if scenario_id in SCENARIOS or not self.randomise_stock:
+        """Return the environment config keys of one episode.
+
+        The project's scenarios run :data:`ARRIVAL_RUNOUT_S` past their goal, so that the
+        steps before the goal have their logged future too; stock environments get their
+        randomised configuration (or none).
+        """
+        if scenario_id in SCENARIOS:
+            return {"arrival_runout_s": ARRIVAL_RUNOUT_S}
+        if not self.randomise_stock:
             return {}
         return randomised_config(scenario_id, seed)
 

@@ -17,6 +17,12 @@ ego within the goal's lateral tolerance), ``"offroad"`` (the ego was off its clo
 ``offroad_duration_s`` in a row; ``None`` disables it). Truncation: ``"timeout"`` when the
 simulated time reaches ``time_limit_s``. The reason is in ``info["termination"]`` (``None``
 while the episode runs).
+
+``arrival_runout_s`` (0 by default) keeps an arrived episode running that long past the goal
+before it ends as ``"arrived"`` (a crash or leaving the road in the run-out still ends it, the
+time limit no longer does). Data collection uses it: a sample needs 3 s of logged future, so
+without a run-out the last 3 s before every goal (the roundabout's exit turn) never become
+training samples.
 """
 
 from __future__ import annotations
@@ -151,6 +157,7 @@ class ScenarioEnv(AbstractEnv):
         self.route_lateral = 0.0
         self.termination: str | None = None
         self.conflict_zone_s: tuple[float, float] | None = None
+        self._arrived_at: float | None = None
         self._previous_route_s = 0.0
         self.start_route_s = 0.0
         self._offroad_time = 0.0
@@ -179,6 +186,7 @@ class ScenarioEnv(AbstractEnv):
                 "neighbour_vehicles_connected_lanes": True,
                 "time_limit_s": spec.time_limit_s if spec else 20.0,
                 "offroad_duration_s": 1.0,
+                "arrival_runout_s": 0.0,
                 "collision_reward": -1.0,
                 "real_time_rendering": False,
             }
@@ -194,6 +202,14 @@ class ScenarioEnv(AbstractEnv):
         limit = self.config["time_limit_s"]
         if not (isinstance(limit, (int, float)) and math.isfinite(limit) and limit > 0):
             raise ValueError(f"time_limit_s must be a positive number, got {limit!r}")
+        runout = self.config["arrival_runout_s"]
+        if not (
+            isinstance(runout, (int, float))
+            and not isinstance(runout, bool)
+            and math.isfinite(runout)
+            and runout >= 0
+        ):
+            raise ValueError(f"arrival_runout_s must be a number >= 0, got {runout!r}")
 
     def define_spaces(self) -> None:
         """Create the observation and action types from the config."""
@@ -218,6 +234,7 @@ class ScenarioEnv(AbstractEnv):
         return self.steps / self.config["simulation_frequency"]
 
     def _reset(self) -> None:
+        self._arrived_at = None
         self._make_road()
         self._configure_road()
         self.road = with_connected_lanes(
@@ -302,13 +319,17 @@ class ScenarioEnv(AbstractEnv):
         else:
             self._offroad_time += 1.0 / self.config["policy_frequency"]
         limit_offroad = self.config["offroad_duration_s"]
+        if self._arrived_at is None and self._goal_reached(self.route_s, self.route_lateral):
+            self._arrived_at = self.sim_time
         if ego.crashed:
             self.termination = "crashed"
-        elif self._goal_reached(self.route_s, self.route_lateral):
+        elif self._arrived_at is not None and (
+            self.sim_time >= self._arrived_at + self.config["arrival_runout_s"] - 1e-9
+        ):
             self.termination = "arrived"
         elif limit_offroad is not None and self._offroad_time >= limit_offroad - 1e-9:
             self.termination = "offroad"
-        elif self.sim_time >= self.config["time_limit_s"] - 1e-9:
+        elif self._arrived_at is None and self.sim_time >= self.config["time_limit_s"] - 1e-9:
             self.termination = TRUNCATION_REASON
         else:
             self.termination = None

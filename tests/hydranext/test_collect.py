@@ -329,3 +329,23 @@ def test_samples_hold_their_junction_situation_and_data_stats_counts_them(collec
     assert main(["data-stats", "--data", str(data_dir), "--json", str(out)]) == 0
     assert json.loads(out.read_text()) == counts
     assert main(["data-stats", "--data", str(tmp_path / "none")]) == 2
+
+
+def test_samples_reach_the_goal_and_record_right_of_way(collection):
+    from sim.scenarios import make_env
+
+    data_dir, _ = collection
+    arrays, _ = load_collection(data_dir)
+    for seed in (3, 6):
+        env = make_env(SCENARIO)
+        env.reset(seed=seed)
+        route = env.unwrapped.route
+        mine = arrays["seed"] == seed
+        s = [float(route.project(p[:2])[0]) for p in arrays["ego_state_world"][mine]]
+        env.close()
+        # the collection's run-out gives the steps just before the goal their 3 s of future
+        assert max(s) >= route.goal_s - 5.0, (seed, max(s), route.goal_s)
+    zone = arrays["conflict_zone"]
+    assert (zone[:, 0] < zone[:, 1]).all() and (zone[:, 0] < 100.0).any()
+    assert arrays["agent_priority"].any()  # the yield junction's priority streams
+    assert not (arrays["agent_priority"] & ~arrays["agent_mask"]).any()
