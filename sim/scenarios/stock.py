@@ -27,6 +27,11 @@ privileged policies what the project's scenarios give them, and changes as littl
 
 Environments that cannot be driven this way raise a ``ValueError`` that says why
 (:data:`UNSUPPORTED`).
+
+One key is added where the road allows it: ``speed_limit`` [m/s] on the highway family
+(:data:`SPEED_LIMIT_FAMILIES`), whose road highway-env builds with a fixed 30 m/s. It sets every
+lane's limit before the traffic is placed, so the traffic's speeds (highway-env draws them at 0.7
+to 0.8 times the lane's limit) follow it; ``None`` (the default) keeps highway-env's road.
 """
 
 from __future__ import annotations
@@ -44,6 +49,9 @@ from sim.scenarios.base import reject_unknown_keys, validate_harness_config
 from sim.scenarios.spec import ScenarioSpec
 from sim.scenarios.stock_ids import DEFAULT_TIME_LIMIT_S, check_supported, family, stock_group
 from sim.scenarios.vehicles import EgoVehicle
+
+SPEED_LIMIT_FAMILIES = ("highway",)
+"""Stock families whose road takes the ``speed_limit`` key (one limit on every lane)."""
 
 ACTION_TESTING_REWARDS = ("merge", "roundabout")
 """Families whose reward tests ``action in [0, 2]`` (a lane-change penalty for discrete
@@ -137,12 +145,31 @@ class StockAdapter:
         super().__init__(config=config, render_mode=render_mode)
 
     # ------------------------------------------------------------------ configuration
+    @classmethod
+    def default_config(cls) -> dict:
+        """Return the environment's defaults, with ``speed_limit`` where the road takes one."""
+        config = super().default_config()
+        if cls.STOCK_ID and family(cls.STOCK_ID) in SPEED_LIMIT_FAMILIES:
+            config["speed_limit"] = None
+        return config
+
     def configure(self, config: dict | None) -> None:
         """Update the configuration, rejecting unknown keys and invalid frequencies."""
         if config:
             reject_unknown_keys(self.STOCK_ID, config, {*self.config, "time_limit_s"})
         super().configure(config)
         validate_harness_config(self.STOCK_ID, self.config)
+        limit = self.config.get("speed_limit")
+        if limit is not None and not (
+            isinstance(limit, (int, float))
+            and not isinstance(limit, bool)
+            and math.isfinite(limit)
+            and limit > 0
+        ):
+            raise ValueError(
+                f"speed_limit must be a positive number [m/s] or None for {self.STOCK_ID}, "
+                f"got {limit!r}"
+            )
 
     def define_spaces(self) -> None:
         """Create the spaces; the continuous action creates the project's ego."""
@@ -163,6 +190,15 @@ class StockAdapter:
         return float(limit) if limit else DEFAULT_TIME_LIMIT_S
 
     # ------------------------------------------------------------------ reset and step
+    def _create_road(self) -> None:
+        super()._create_road()
+        limit = self.config.get("speed_limit")
+        if limit is not None:
+            for ends in self.road.network.graph.values():
+                for lanes in ends.values():
+                    for lane in lanes:
+                        lane.speed_limit = float(limit)
+
     def _reset(self) -> None:
         super()._reset()
         self.route = route_for(self, self.STOCK_ID, self.time_limit_s)

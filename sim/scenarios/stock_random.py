@@ -23,14 +23,16 @@ RANGES: dict[str, tuple[float, float]] = {
     "vehicles_count": (10, 50),
     "initial_vehicle_count": (5, 15),
     "spawn_probability": (0.3, 0.8),
+    "speed_limit": (20.0, 40.0),
 }
-"""Key -> inclusive range drawn uniformly (whole numbers for integer keys)."""
+"""Key -> inclusive range drawn uniformly (whole numbers for integer keys); ``speed_limit`` is
+the adapter's key (:data:`sim.scenarios.stock.SPEED_LIMIT_FAMILIES`), not highway-env's."""
 
 INTEGER_KEYS = ("lanes_count", "vehicles_count", "initial_vehicle_count")
 """Keys drawn as whole numbers."""
 
 FAMILY_KEYS: dict[str, tuple[str, ...]] = {
-    "highway": ("lanes_count", "vehicles_density", "vehicles_count"),
+    "highway": ("lanes_count", "vehicles_density", "vehicles_count", "speed_limit"),
     "merge": ("vehicles_count",),
     "intersection": ("initial_vehicle_count", "spawn_probability"),
     "exit": ("vehicles_density", "vehicles_count"),

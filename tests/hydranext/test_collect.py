@@ -279,8 +279,9 @@ def test_stock_environments_are_collected_in_randomised_configurations(tmp_path)
     env_id, seed = "highway-fast-v0", 7
     drawn = randomised_config(env_id, seed)
     assert drawn == randomised_config(env_id, seed)  # a pure function of id and seed
-    assert set(drawn) == {"lanes_count", "vehicles_density", "vehicles_count"}
+    assert set(drawn) == {"lanes_count", "vehicles_density", "vehicles_count", "speed_limit"}
     assert 2 <= drawn["lanes_count"] <= 5 and 10 <= drawn["vehicles_count"] <= 50
+    assert 20.0 <= drawn["speed_limit"] <= 40.0
     assert randomised_config("roundabout-v0", seed) == {}
     env = make_env(env_id, **drawn)
     env.reset(seed=seed)

@@ -107,3 +107,24 @@ def test_env_config_values_are_json_and_bad_ones_are_named():
         parse_env_config("lanes")
     with pytest.raises(ValueError, match="given twice"):
         parse_env_config("duration=5,duration=6")
+
+
+def test_speed_limit_key_sets_the_highway_and_its_traffic() -> None:
+    env = make_env("highway-v0", speed_limit=20.0)
+    env.reset(seed=1)
+    core = env.unwrapped
+    graph = core.road.network.graph
+    limits = {lane.speed_limit for ends in graph.values() for row in ends.values() for lane in row}
+    assert limits == {20.0}
+    assert np.all(core.route.speed_limit == 20.0)
+    traffic = [v.speed for v in core.road.vehicles if v is not core.ego]
+    assert traffic and max(traffic) <= 0.8 * 20.0 + 1e-9  # drawn from the lane's limit
+    env.close()
+    default = make_env("highway-v0")
+    default.reset(seed=1)
+    assert np.all(default.unwrapped.route.speed_limit == 30.0)  # highway-env's own road
+    default.close()
+    with pytest.raises(ValueError, match="speed_limit"):
+        make_env("merge-v0", speed_limit=20.0)  # the merge's road is built for its limits
+    with pytest.raises(ValueError, match="speed_limit"):
+        make_env("highway-v0", speed_limit=0.0)
