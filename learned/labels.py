@@ -92,7 +92,14 @@ import torch
 
 from dynamics.geometry import boxes_overlap
 from learned.right_of_way_labels import right_of_way_labels
-from learned.schema import FUTURE_STEPS, LABEL_ROUTE_SPACING, POLICY_DT, TRAJ_DT, TRAJ_STEPS
+from learned.schema import (
+    FUTURE_STEPS,
+    LABEL_ROUTE_SPACING,
+    POLICY_DT,
+    TRAJ_DT,
+    TRAJ_STEPS,
+    sample_fields,
+)
 from learned.speed_labels import speed_limit_labels
 from learned.vocabulary import anchor_headings
 from sim.observation import AGENT_FEATURES, EGO_FEATURES, LANE_FEATURES
@@ -125,6 +132,7 @@ _HEADING_BIN = 0.2  # heading bin [rad] of those groups
 _MAX_OFFSET = (_SUB - 1) / 2  # the 10 Hz steps of a block lie -2 .. 2 steps from its middle
 _EPS = 1e-3  # [m] and [rad]: margin that keeps the group-level decisions conservative
 _SLACK = 0.05  # [m] added to the coarse collision bounds (float32 rounding of cdist)
+_SCHEMA = sample_fields()  # each input's dtype (bool inputs are checked as masks)
 _IDX = {name: i for i, name in enumerate(AGENT_FEATURES)}
 _LANE_IDX = {name: i for i, name in enumerate(LANE_FEATURES)}
 
@@ -252,7 +260,7 @@ def _check_arrays(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
                 f"metric_labels: field {name!r} has shape {arr.shape}, expected {spec} "
                 f"with sizes so far {sizes}"
             )
-        if name.endswith("mask") or name == "agent_priority":
+        if _SCHEMA[name].dtype == "bool":
             if arr.dtype.kind not in "biu":
                 raise ValueError(f"metric_labels: field {name!r} must be boolean, got {arr.dtype}")
             out[name] = arr.astype(bool)

@@ -28,7 +28,6 @@ pair: about 2 ms a junction sample at V = 1024 on one core.
 from __future__ import annotations
 
 import numpy as np
-import torch
 
 from learned.schema import NO_CONFLICT_ZONE
 
@@ -87,10 +86,10 @@ def right_of_way_labels(
     if todo.size == 0:
         return out
     grid = _PointGrid(positions.reshape(-1, 2), radius)
-    pts = torch.as_tensor(positions, dtype=torch.float32)
+    pts = np.asarray(positions, dtype=np.float32)
     max_lag = int(np.floor(gap / _DT + 1e-6))  # agent time - ego time, in steps
     for s in todo:
-        in_zone = _past_start(pts, float(start[s]), label_route[s], route_spacing).numpy()
+        in_zone = _past_start(pts, float(start[s]), label_route[s], route_spacing)
         if not in_zone.any():
             continue
         keep = agent_priority[s][:, None] & agent_valid[s, :, :t_steps]  # (K, T)
@@ -103,16 +102,15 @@ def right_of_way_labels(
     return out
 
 
-def _past_start(pts: torch.Tensor, start: float, route: np.ndarray, spacing: float) -> torch.Tensor:
+def _past_start(pts: np.ndarray, start: float, route: np.ndarray, spacing: float) -> np.ndarray:
     """Whether each anchor point lies on or past the zone's start line, shape (V, T)."""
     if start <= 0.0:
-        return torch.ones(pts.shape[:2], dtype=torch.bool)
+        return np.ones(pts.shape[:2], dtype=bool)
     i = min(int(start // spacing), route.shape[0] - 2)
     frac = start / spacing - i
-    a, b = route[i], route[i + 1]
-    centre = torch.as_tensor(a + frac * (b - a), dtype=torch.float32)
-    direction = torch.as_tensor(b - a, dtype=torch.float32)
-    return ((pts - centre) @ direction) >= 0.0
+    a, b = route[i].astype(np.float32), route[i + 1].astype(np.float32)
+    centre = a + np.float32(frac) * (b - a)
+    return ((pts - centre) @ (b - a)) >= 0.0
 
 
 class _PointGrid:

@@ -73,6 +73,22 @@ def validate_frequencies(simulation_frequency: object, policy_frequency: object)
         )
 
 
+def check_config_number(env_id: str, name: str, value: object, *, allow_zero: bool) -> None:
+    """Raise ``ValueError`` naming ``name`` unless ``value`` is a finite number above 0.
+
+    ``allow_zero`` admits 0 as well; a bool is not a number here.
+    """
+    ok = (
+        isinstance(value, (int, float))
+        and not isinstance(value, bool)
+        and math.isfinite(value)
+        and (value >= 0 if allow_zero else value > 0)
+    )
+    if not ok:
+        bound = ">= 0" if allow_zero else "> 0"
+        raise ValueError(f"{name} must be a finite number {bound} for {env_id}, got {value!r}")
+
+
 def reject_unknown_keys(env_id: str, config: dict, known) -> None:
     """Raise ``ValueError`` naming the keys of ``config`` not in ``known`` (and the valid ones)."""
     unknown = sorted(set(config) - set(known))
@@ -202,14 +218,9 @@ class ScenarioEnv(AbstractEnv):
         limit = self.config["time_limit_s"]
         if not (isinstance(limit, (int, float)) and math.isfinite(limit) and limit > 0):
             raise ValueError(f"time_limit_s must be a positive number, got {limit!r}")
-        runout = self.config["arrival_runout_s"]
-        if not (
-            isinstance(runout, (int, float))
-            and not isinstance(runout, bool)
-            and math.isfinite(runout)
-            and runout >= 0
-        ):
-            raise ValueError(f"arrival_runout_s must be a number >= 0, got {runout!r}")
+        check_config_number(
+            self.SCENARIO_ID, "arrival_runout_s", self.config["arrival_runout_s"], allow_zero=True
+        )
 
     def define_spaces(self) -> None:
         """Create the observation and action types from the config."""

@@ -45,7 +45,11 @@ from highway_env.envs.common.action import ContinuousAction
 from highway_env.vehicle.controller import MDPVehicle
 
 from sim.route import LaneIndex, Route
-from sim.scenarios.base import reject_unknown_keys, validate_harness_config
+from sim.scenarios.base import (
+    check_config_number,
+    reject_unknown_keys,
+    validate_harness_config,
+)
 from sim.scenarios.spec import ScenarioSpec
 from sim.scenarios.stock_ids import DEFAULT_TIME_LIMIT_S, check_supported, family, stock_group
 from sim.scenarios.vehicles import EgoVehicle
@@ -159,16 +163,9 @@ class StockAdapter:
             reject_unknown_keys(self.STOCK_ID, config, {*self.config, "time_limit_s"})
         super().configure(config)
         validate_harness_config(self.STOCK_ID, self.config)
-        limit = self.config.get("speed_limit")
-        if limit is not None and not (
-            isinstance(limit, (int, float))
-            and not isinstance(limit, bool)
-            and math.isfinite(limit)
-            and limit > 0
-        ):
-            raise ValueError(
-                f"speed_limit must be a positive number [m/s] or None for {self.STOCK_ID}, "
-                f"got {limit!r}"
+        if self.config.get("speed_limit") is not None:
+            check_config_number(
+                self.STOCK_ID, "speed_limit", self.config["speed_limit"], allow_zero=False
             )
 
     def define_spaces(self) -> None:
