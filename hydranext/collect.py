@@ -39,14 +39,19 @@ from planner.registry import make_policy, parse_policy_name
 from sim.files import atomic_write, atomic_write_text, file_sha256
 from sim.runner import run_episode
 from sim.scenarios import DATA_IDS, SCENARIOS
-from sim.scenarios.stock_ids import check_supported, is_stock
+from sim.scenarios.stock_ids import check_supported, family, is_stock
 from sim.scenarios.stock_random import randomised_config
 from sim.seeds import HELD_OUT, check_seeds
 
 ARRIVAL_RUNOUT_S = FUTURE_STEPS * POLICY_DT
 """How long a project scenario's episode runs on past its goal while collecting [s]: a step
 becomes a sample only with this much logged future, so without it the last 3 s before the goal
-(the roundabout's exit turn) are never in the data."""
+(the roundabout's exit turn) are never in the data. Stock environments get it too."""
+
+STOCK_DURATION_S: dict[str, float] = {"roundabout": 25.0}
+"""Stock families collected with a longer ``duration`` than highway-env's [s]: roundabout-v0's
+11 s ends every episode of a driver that yields before it leaves the ring (the expert needs
+13-16 s), so its exit would never be in the data."""
 
 
 @dataclass(frozen=True)
@@ -127,15 +132,19 @@ class CollectConfig:
     def env_config(self, scenario_id: str, seed: int) -> dict:
         """Return the environment config keys of one episode.
 
-        The project's scenarios run :data:`ARRIVAL_RUNOUT_S` past their goal, so that the
-        steps before the goal have their logged future too; stock environments get their
-        randomised configuration (or none).
+        Every episode runs :data:`ARRIVAL_RUNOUT_S` past its goal, so that the steps before
+        the goal have their logged future too; stock environments also get their randomised
+        configuration (unless ``randomise_stock`` is off) and the durations of
+        :data:`STOCK_DURATION_S`.
         """
+        config: dict = {"arrival_runout_s": ARRIVAL_RUNOUT_S}
         if scenario_id in SCENARIOS:
-            return {"arrival_runout_s": ARRIVAL_RUNOUT_S}
-        if not self.randomise_stock:
-            return {}
-        return randomised_config(scenario_id, seed)
+            return config
+        if family(scenario_id) in STOCK_DURATION_S:
+            config["duration"] = STOCK_DURATION_S[family(scenario_id)]
+        if self.randomise_stock:
+            config.update(randomised_config(scenario_id, seed))
+        return config
 
     def to_json(self) -> dict:
         """Return a JSON-serialisable form (what the manifest stores)."""

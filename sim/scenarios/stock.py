@@ -28,6 +28,10 @@ privileged policies what the project's scenarios give them, and changes as littl
 Environments that cannot be driven this way raise a ``ValueError`` that says why
 (:data:`UNSUPPORTED`).
 
+``arrival_runout_s`` [s] (0 by default), as on the project's scenarios, keeps an arrived
+episode running that long (the environment's own end and time limit are held off; a crash still
+ends it): data collection needs the steps before arrival to have their logged future.
+
 One key is added where the road allows it: ``speed_limit`` [m/s] on the highway family
 (:data:`SPEED_LIMIT_FAMILIES`), whose road highway-env builds with a fixed 30 m/s. It sets every
 lane's limit before the traffic is placed, so the traffic's speeds (highway-env draws them at 0.7
@@ -153,6 +157,8 @@ class StockAdapter:
     def default_config(cls) -> dict:
         """Return the environment's defaults, with ``speed_limit`` where the road takes one."""
         config = super().default_config()
+        if cls.STOCK_ID:
+            config["arrival_runout_s"] = 0.0
         if cls.STOCK_ID and family(cls.STOCK_ID) in SPEED_LIMIT_FAMILIES:
             config["speed_limit"] = None
         return config
@@ -163,6 +169,12 @@ class StockAdapter:
             reject_unknown_keys(self.STOCK_ID, config, {*self.config, "time_limit_s"})
         super().configure(config)
         validate_harness_config(self.STOCK_ID, self.config)
+        check_config_number(
+            self.STOCK_ID,
+            "arrival_runout_s",
+            self.config.get("arrival_runout_s", 0.0),
+            allow_zero=True,
+        )
         if self.config.get("speed_limit") is not None:
             check_config_number(
                 self.STOCK_ID, "speed_limit", self.config["speed_limit"], allow_zero=False
@@ -202,6 +214,7 @@ class StockAdapter:
         self.scenario_spec = stock_spec(self.STOCK_ID, self.time_limit_s)
         self.termination = None
         self.env_return = 0.0
+        self._arrived_at: float | None = None
 
     def _rewards(self, action):
         if family(self.STOCK_ID) in ACTION_TESTING_REWARDS and isinstance(action, np.ndarray):
@@ -226,6 +239,8 @@ class StockAdapter:
                 vehicle.speed = 0.0
         self.env_return += float(reward)
         self.termination = self._termination(bool(terminated), bool(truncated))
+        if self.termination == "arrived" and self._in_runout():
+            self.termination, terminated, truncated = None, False, False
         if self.termination in ("arrived", "crashed"):
             terminated = True
         info = dict(info)
@@ -237,8 +252,17 @@ class StockAdapter:
         )
         return obs, reward, terminated, truncated, info
 
+    def _in_runout(self) -> bool:
+        """Record the first arrival; whether the episode is still inside its run-out."""
+        if self._arrived_at is None:
+            self._arrived_at = float(self.time)
+        runout = float(self.config.get("arrival_runout_s") or 0.0)
+        return self.time < self._arrived_at + runout - 1e-9
+
     def _termination(self, terminated: bool, truncated: bool) -> str | None:
         ego = self.vehicle
+        if self._arrived_at is not None:
+            return "crashed" if ego.crashed else "arrived"
         if ego.crashed:
             return "crashed"
         corridor = getattr(self.route, "corridor", False)
@@ -420,4 +444,5 @@ def route_for(env, env_id: str, time_limit_s: float) -> Route:
         route.arrive_when_ended = True
         return route
     speed = max(float(ego.speed), float(getattr(ego.lane, "speed_limit", 0.0) or 0.0), 10.0)
-    return corridor_route(env, 1.2 * speed * time_limit_s + 50.0)
+    driven_s = time_limit_s + float(env.config.get("arrival_runout_s") or 0.0)
+    return corridor_route(env, 1.2 * speed * driven_s + 50.0)

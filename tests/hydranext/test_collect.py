@@ -11,7 +11,7 @@ import pytest
 import hydranext.collect as collect_mod
 import learned.collection as collection_mod
 from dynamics import Control
-from hydranext.collect import CollectConfig, collect
+from hydranext.collect import ARRIVAL_RUNOUT_S, CollectConfig, collect
 from hydranext.recorder import EpisodeLog, PerturbationConfig, _Step, episode_samples
 from learned.collection import load_collection, load_shard, shard_name
 from learned.schema import FUTURE_STEPS, sample_fields, validate_sample_arrays
@@ -292,14 +292,17 @@ def test_stock_environments_are_collected_in_randomised_configurations(tmp_path)
     config = CollectConfig(scenarios=(env_id,), seeds=(seed,), sample_every=10)
     manifest = collect(config, tmp_path / "stock", workers=1, progress=False)
     (episode,) = manifest["shards"][0]["episodes"]
-    assert episode["env_config"] == drawn and episode["scenario"] == env_id
+    assert episode["env_config"] == {**drawn, "arrival_runout_s": ARRIVAL_RUNOUT_S}
+    assert episode["scenario"] == env_id
     arrays, _ = load_collection(tmp_path / "stock")
     assert arrays["step"].shape[0] == episode["samples"] > 0
     assert set(arrays["scenario"].tolist()) == {DATA_IDS.index(env_id)}
     with pytest.raises(ValueError, match="parking"):
         CollectConfig(scenarios=("parking-v0",), seeds=(1,))
     defaults = CollectConfig(scenarios=(env_id,), seeds=(seed,), randomise_stock=False)
-    assert defaults.env_config(env_id, seed) == {}
+    assert defaults.env_config(env_id, seed) == {"arrival_runout_s": ARRIVAL_RUNOUT_S}
+    roundabout = CollectConfig(scenarios=("roundabout-v0",), seeds=(seed,))
+    assert roundabout.env_config("roundabout-v0", seed)["duration"] == 25.0  # its 11 s is short
     assert CollectConfig.from_json(config.to_json()) == config
 
 
