@@ -28,6 +28,9 @@ STATUS_EGO_FEATURES = tuple(
     f for f in EGO_FEATURES if f not in ("accel", "yaw_rate", "wheel_angle")
 )
 """The ego features a new encoder reads (see ``SceneEncoderConfig.ego_features``)."""
+PAPER_EGO_FEATURES = ("speed", "nav_left", "nav_straight", "nav_right")
+"""The paper's ego status: "the current longitudinal velocity and a one-hot navigation
+command" (no target point, no speed limit)."""
 TYPE_EGO, TYPE_ROUTE, TYPE_AGENT, TYPE_LANE = range(4)
 EGO_TOKEN = 0
 """Index of the ego token in the token sequence."""

@@ -52,6 +52,10 @@ class LossWeights:
         Soft imitation target ``softmax(-sum (anchor - gt)^2 / imitation_temperature)``.
     focal_alpha, focal_gamma : float
         Sigmoid focal loss of the brake.
+    throttle_all_steps : bool
+        Average the throttle cross-entropy over every step, as the paper's
+        ``L_throttle = sum_t CE`` does; by default it skips the steps where the expert brakes
+        (the release's choice: the brake head decides those steps).
     """
 
     imi: float = 1.0
@@ -67,9 +71,14 @@ class LossWeights:
     imitation_temperature: float = 0.5
     focal_alpha: float = 0.728
     focal_gamma: float = 2.0
+    throttle_all_steps: bool = False
 
     def __post_init__(self) -> None:
+        if not isinstance(self.throttle_all_steps, bool):
+            raise ValueError(f"throttle_all_steps must be a bool, got {self.throttle_all_steps!r}")
         for name, value in asdict(self).items():
+            if name == "throttle_all_steps":
+                continue
             if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"loss weight {name} must be finite and >= 0, got {value!r}")
         if self.imitation_temperature <= 0:
@@ -251,7 +260,8 @@ def control_loss(
     -------
     total : Tensor
         ``brake * L_brake + throttle * L_throttle + steer * L_steer``. The throttle term is
-        averaged over the steps where the expert does not brake (0 if it brakes everywhere).
+        averaged over the steps where the expert does not brake (0 if it brakes everywhere),
+        or over every step with ``weights.throttle_all_steps``.
     components : dict of str to Tensor
         ``brake``, ``throttle``, ``steer`` (unweighted, detached).
     """
@@ -265,6 +275,8 @@ def control_loss(
         outputs["brake"], tgt["brake"].to(outputs["brake"].dtype), w.focal_alpha, w.focal_gamma
     ).mean()
     moving = tgt["brake"] < 0.5
+    if w.throttle_all_steps:
+        moving = torch.ones_like(moving)
     throttle_ce = nnf.cross_entropy(
         outputs["throttle"].flatten(0, 1), tgt["throttle_idx"].flatten(), reduction="none"
     )

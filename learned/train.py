@@ -29,7 +29,7 @@ from tqdm.auto import tqdm
 from learned.checkpoint import load_model, save_checkpoint, write_config
 from learned.collection import CODE_VERSION, load_collections
 from learned.dataset import LABEL_KEYS, TrainingSet, episode_split
-from learned.encoder import STATUS_EGO_FEATURES
+from learned.encoder import PAPER_EGO_FEATURES, STATUS_EGO_FEATURES
 from learned.labels import LabelConfig, metric_labels
 from learned.losses import (
     LossWeights,
@@ -52,8 +52,29 @@ from sim.observation import EGO_FEATURES
 from sim.scenarios import DATA_IDS
 from sim.seeds import HELD_OUT, check_seeds
 
-EGO_STATUS_CHOICES = {"status": STATUS_EGO_FEATURES, "all": EGO_FEATURES}
+EGO_STATUS_CHOICES = {
+    "status": STATUS_EGO_FEATURES,
+    "all": EGO_FEATURES,
+    "paper": PAPER_EGO_FEATURES,
+}
 """``TrainConfig.ego_status``: the ego features the encoder reads."""
+
+RECIPES: dict[str, dict] = {
+    "release": {},
+    "paper": {
+        "vocab_size": 4096,
+        "stop_anchors": False,
+        "metrics": LEGACY_METRIC_HEADS,
+        "progress_reference": "expert",
+        "ego_status": "paper",
+        "losses": {"col": 1.0, "brake": 1.0, "throttle_all_steps": True},
+    },
+}
+"""Named training recipes (:meth:`TrainConfig.from_recipe`). ``release``: the defaults.
+``paper``: the paper's training settings: 4096 k-means anchors, the three metric heads
+collision, soft lane keeping and ego progress, progress normalised by the expert's, the ego
+status of speed and one-hot command, and the losses summed with weight 1 each (the release's
+code weights collision 2 and brake 5), the throttle over every step."""
 
 POSITIVE_INT_FIELDS = (
     "steps",
@@ -117,10 +138,11 @@ class TrainConfig:
     exclude_failed : bool
         Train only on the episodes in which the expert succeeded (``manifest.json``'s
         per-episode ``success``); validation keeps every held-out episode.
-    ego_status : {"status", "all"}
+    ego_status : {"status", "all", "paper"}
         The encoder's ego features: ``"status"`` (speed, navigation, target point, speed
         limit; :data:`learned.encoder.STATUS_EGO_FEATURES`) or ``"all"`` (also the measured
-        acceleration, yaw rate and wheel angle, as checkpoints before this option read).
+        acceleration, yaw rate and wheel angle, as checkpoints before this option read) or
+        ``"paper"`` (speed and the one-hot command, :data:`learned.encoder.PAPER_EGO_FEATURES`).
     metrics : tuple of str
         pi_traj's metric heads, a subset of :data:`learned.pi_traj.METRIC_HEADS` in its order
         (all five by default; the first three are the checkpoints before ``speed_limit``, the
@@ -157,6 +179,22 @@ class TrainConfig:
     metrics: tuple[str, ...] = METRIC_HEADS
     progress_reference: str = "best"
     allow_held_out: bool = False
+
+    @classmethod
+    def from_recipe(cls, recipe: str = "release", **overrides) -> TrainConfig:
+        """Return the config of a named recipe (:data:`RECIPES`), with ``overrides`` on top.
+
+        Raises
+        ------
+        ValueError
+            For an unknown recipe, naming it and the known ones.
+        """
+        if recipe not in RECIPES:
+            raise ValueError(f"unknown recipe {recipe!r}; known: {', '.join(RECIPES)}")
+        values = dict(RECIPES[recipe])
+        if "losses" in values:
+            values["losses"] = LossWeights(**values["losses"])
+        return cls(**{**values, **overrides})
 
     def label_config(self) -> LabelConfig:
         """Return the metric-label parameters this recipe trains on."""

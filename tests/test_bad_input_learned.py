@@ -75,7 +75,9 @@ def test_train_config_traj_batch_may_not_exceed_the_batch(batch):
 
 
 @SETTINGS
-@given(st.one_of(st.text(max_size=8).filter(lambda t: t not in ("status", "all")), st.none()))
+@given(
+    st.one_of(st.text(max_size=8).filter(lambda t: t not in ("status", "all", "paper")), st.none())
+)
 def test_train_config_ego_status_is_a_choice(value):
     with pytest.raises(ValueError, match="ego_status"):
         TrainConfig(ego_status=value)

@@ -21,7 +21,17 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="train pi_traj, pi_ctrl and pi_dp on a collection",
         description="Train the three branches; options left out take learned.train.TrainConfig's "
         "defaults (5000 steps, batch 128 with 32 for pi_traj, lr 1e-3, 1024 anchors, width 64, "
-        "seed 0, one thread, pi_ctrl 2 Hz, pi_dp 10 Hz, all five metric heads).",
+        "seed 0, one thread, pi_ctrl 2 Hz, pi_dp 10 Hz, all five metric heads); --recipe "
+        "paper starts from the paper's training settings instead (learned.train.RECIPES).",
+    )
+    tr.add_argument(
+        "--recipe",
+        choices=("release", "paper"),
+        default="release",
+        help="the settings options left out take: release (TrainConfig's defaults) or paper "
+        "(4096 anchors without stop anchors, three metric heads, progress against the expert, "
+        "speed and command as ego status, every loss weight 1, throttle over every step) "
+        "(%(default)s)",
     )
     tr.add_argument(
         "--data",
@@ -72,10 +82,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     tr.add_argument(
         "--ego-status",
-        choices=("status", "all"),
+        choices=("status", "all", "paper"),
         default=DEFAULT,
         help="ego features the encoder reads: status (speed, navigation, target, speed limit; "
-        "the default) or all (also acceleration, yaw rate, wheel angle)",
+        "the default), all (also acceleration, yaw rate, wheel angle) or paper (speed and "
+        "navigation)",
     )
     rates = {
         "--ctrl-hz": "pi_ctrl rate: 2 (4 queries, 0.5 s apart; default) or 10 (10, 0.1 s apart)",
@@ -109,16 +120,18 @@ def config_from_args(args: argparse.Namespace):
     }
     if "metrics" in given:
         given["metrics"] = tuple(m.strip() for m in given["metrics"].split(",") if m.strip())
-    base = TrainConfig(**given)
+    recipe = getattr(args, "recipe", "release")
+    base = TrainConfig.from_recipe(recipe, **given)
     steps = base.steps
-    return TrainConfig(
+    return TrainConfig.from_recipe(
+        recipe,
         **{
             **given,
             "traj_batch_size": min(base.traj_batch_size, base.batch_size),
             "log_every": min(base.log_every, steps),
             "eval_every": min(base.eval_every, steps),
             "checkpoint_every": min(base.checkpoint_every, steps),
-        }
+        },
     )
 
 
