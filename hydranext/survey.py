@@ -89,8 +89,10 @@ STANDSTILL_SPEED = 0.1
 """Speed below which a vehicle stands still [m/s]."""
 
 
-def parked_episode(scenario_id: str, seed: int) -> dict:
+def parked_episode(scenario_id: str, seed: int, env_config: dict | None = None) -> dict:
     """Run one episode with the ego parked at its start; report the traffic's own collisions.
+
+    ``env_config`` holds environment config keys (:func:`sim.scenarios.make_env`).
 
     The ego is stopped at reset and held with a zero action (it cannot roll). A collision
     between two other vehicles counts; one with the parked ego is reported apart. The longest
@@ -102,7 +104,7 @@ def parked_episode(scenario_id: str, seed: int) -> dict:
         ``traffic_collision`` (bool), ``ego_hit`` (bool), ``time`` of the first traffic
         collision [s] (None without), ``steps``, ``max_standstill`` [s].
     """
-    env = make_env(scenario_id)
+    env = make_env(scenario_id, **(env_config or {}))
     try:
         env.reset(seed=seed)
         core = env.unwrapped
@@ -139,8 +141,13 @@ def parked_episode(scenario_id: str, seed: int) -> dict:
         env.close()
 
 
-def traffic_survey(scenario_ids: list[str], seeds: list[int]) -> dict:
+def traffic_survey(
+    scenario_ids: list[str], seeds: list[int], env_config: dict | None = None
+) -> dict:
     """Count, per scenario, the episodes in which the traffic collides on its own.
+
+    ``env_config`` holds environment config keys applied to every scenario (highway-env's
+    ``other_vehicles_type`` on a stock environment, say).
 
     Returns
     -------
@@ -152,7 +159,7 @@ def traffic_survey(scenario_ids: list[str], seeds: list[int]) -> dict:
     """
     out = {}
     for scenario_id in scenario_ids:
-        runs = {seed: parked_episode(scenario_id, seed) for seed in seeds}
+        runs = {seed: parked_episode(scenario_id, seed, env_config) for seed in seeds}
         bad = [seed for seed, run in runs.items() if run["traffic_collision"]]
         stuck = [seed for seed, run in runs.items() if run["max_standstill"] > STANDSTILL_S]
         out[scenario_id] = {

@@ -43,3 +43,14 @@ def test_junction_traffic_does_not_collide_with_the_ego_parked(scenario_id):
         assert not run["traffic_collision"], (scenario_id, seed, run)
         assert not run["ego_hit"], (scenario_id, seed, run)
         assert run["max_standstill"] <= 8.0, (scenario_id, seed, run)
+
+
+def test_the_traffic_survey_takes_environment_config_keys(capsys) -> None:
+    run = parked_episode("intersection-v1", 5000, {"duration": 2})
+    assert run["steps"] == 20  # highway-env's own 13 s, shortened by the key
+    with pytest.raises(ValueError, match="'lanes'"):
+        parked_episode("intersection-v1", 5000, {"lanes": 3})
+    status = main(["survey", "traffic", "--scenarios", "intersection-v1", "--seeds", "1",
+                   "--env-config", "lanes=3"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert status == 2 and "'lanes'" in err and "Traceback" not in err
