@@ -46,11 +46,13 @@ def test_junction_traffic_does_not_collide_with_the_ego_parked(scenario_id):
 
 
 def test_the_traffic_survey_takes_environment_config_keys(capsys) -> None:
-    run = parked_episode("intersection-v1", 5000, {"duration": 2})
-    assert run["steps"] == 20  # highway-env's own 13 s, shortened by the key
+    # highway-v0, not a stock intersection: that one rewrites IDMVehicle's class attributes
+    # for the rest of the process (tests/sim/test_scenario_env.py)
+    run = parked_episode("highway-v0", 5000, {"duration": 2})
+    assert run["steps"] == 20  # highway-env's own 40 s, shortened by the key
     with pytest.raises(ValueError, match="'lanes'"):
-        parked_episode("intersection-v1", 5000, {"lanes": 3})
-    status = main(["survey", "traffic", "--scenarios", "intersection-v1", "--seeds", "1",
+        parked_episode("highway-v0", 5000, {"lanes": 3})
+    status = main(["survey", "traffic", "--scenarios", "highway-v0", "--seeds", "1",
                    "--env-config", "lanes=3"])  # fmt: skip
     err = capsys.readouterr().err
     assert status == 2 and "'lanes'" in err and "Traceback" not in err
