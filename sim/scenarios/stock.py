@@ -155,7 +155,11 @@ class StockAdapter:
     # ------------------------------------------------------------------ configuration
     @classmethod
     def default_config(cls) -> dict:
-        """Return the environment's defaults, with ``speed_limit`` where the road takes one."""
+        """Return the environment's defaults, plus ``arrival_runout_s`` and ``speed_limit``.
+
+        ``arrival_runout_s`` is 0 on every stock environment; ``speed_limit`` (None) only
+        where the road takes one (:data:`SPEED_LIMIT_FAMILIES`).
+        """
         config = super().default_config()
         if cls.STOCK_ID:
             config["arrival_runout_s"] = 0.0

@@ -16,6 +16,7 @@ from learned.encoder import PAPER_EGO_FEATURES
 from learned.losses import LossWeights, control_loss
 from learned.pi_ctrl import ControlDecoderConfig, control_targets
 from learned.train import TrainConfig, train
+from tests.learned.test_train import tiny_config
 
 
 def test_the_paper_recipe_holds_the_papers_training_settings() -> None:
@@ -72,17 +73,8 @@ def test_throttle_loss_over_every_step_or_only_where_the_expert_does_not_brake()
 
 def test_a_checkpoint_of_the_papers_ego_status_reads_speed_and_command(collection, tmp_path):
     data, _ = collection
-    cfg = TrainConfig.from_recipe(
-        "paper",
-        steps=2,
-        batch_size=16,
-        traj_batch_size=8,
-        vocab_size=16,
-        d_model=32,
-        log_every=2,
-        eval_every=2,
-        checkpoint_every=2,
-        warmup_steps=1,
+    cfg = tiny_config(
+        "paper", steps=2, vocab_size=16, log_every=2, eval_every=2, checkpoint_every=2
     )
     out = train(data, tmp_path / "paper", cfg, progress=False)
     record = json.loads((out / "config.json").read_text())

@@ -18,7 +18,7 @@ from planner.branches import ControlDecoderPolicy, DiffusionRandomPolicy, Trajec
 from sim.runner import run_episode
 
 
-def tiny_config(**overrides) -> TrainConfig:
+def tiny_config(recipe: str = "release", **overrides) -> TrainConfig:
     base = dict(
         steps=6,
         batch_size=16,
@@ -31,7 +31,7 @@ def tiny_config(**overrides) -> TrainConfig:
         checkpoint_every=3,
         warmup_steps=1,
     )
-    return TrainConfig(**{**base, **overrides})
+    return TrainConfig.from_recipe(recipe, **{**base, **overrides})
 
 
 @pytest.fixture(scope="module")
