@@ -16,6 +16,7 @@ from learned.model import ModelConfig
 from learned.pi_ctrl import ControlDecoderConfig
 from learned.pi_dp import DiffusionPolicyConfig
 from learned.train import POSITIVE_INT_FIELDS, TrainConfig
+from sim.scenarios.stock_ids import is_stock
 
 SETTINGS = settings(max_examples=40, deadline=None)
 SCENARIO = "hydranext/brake-lead-v0"
@@ -115,8 +116,9 @@ def test_collect_config_seeds_must_be_non_negative_integers(seed):
 
 
 @SETTINGS
-@given(st.text(min_size=1, max_size=20).filter(lambda s: "/" not in s))
+@given(st.text(min_size=1, max_size=20).filter(lambda s: "/" not in s and not is_stock(s)))
 def test_collect_config_names_an_unknown_scenario(name):
+    # hypothesis also draws string constants from the code under test: "merge-v0" is a known id
     with pytest.raises(ValueError, match=re.escape(f"unknown scenario {name!r}")):
         CollectConfig(scenarios=(SCENARIO, name), seeds=(1,))
 
