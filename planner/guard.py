@@ -9,6 +9,13 @@ observed lane they drive on (``GuardConfig.forecast = "lane"``,
 and braking would not hit anyone as soon, the guard replaces the control by the brake. An agent
 that would hit the ego however it brakes (from behind) is no reason to brake.
 
+Braking does not help when the ego drifts into the side of a car beside it (a lane change into
+an occupied lane, where a ramp joins): the brake keeps the steer, and the overlap comes as soon.
+With ``GuardConfig.escape_steers`` the guard then also tries the held control and the brake
+with each of those steers in turn, the closest to the held steer first, and takes the first that
+hits nobody within the horizon and keeps the ego on the observed lanes: the smallest change of
+steer that escapes. Only when none does, it brakes as before if that hits later.
+
 The emergency brake (:func:`emergency_brake`) decides how hard a brake is: the actuation map's
 ``brake = 1`` decelerates at 4 m/s^2, inside the comfort bound the learned decoders were trained
 with, while the vehicle (and highway-env's ``ContinuousAction``) can decelerate at 5 m/s^2. When
@@ -36,6 +43,10 @@ _X, _Y, _COS, _SIN, _VX, _VY, _LEN, _WID = (
     for name in ("x", "y", "cos_yaw", "sin_yaw", "vx", "vy", "length", "width")
 )
 
+ESCAPE_STEERS = tuple(round(0.1 * k, 1) for k in range(-5, 6))
+"""Escape steers of ``hydranext@escape=on``: -0.5 to 0.5 by 0.1, normalised (at most half
+the lateral acceleration the actuation map's full steer asks for)."""
+
 
 @dataclass(frozen=True)
 class GuardConfig:
@@ -57,6 +68,12 @@ class GuardConfig:
     forecast : {"cv", "lane"}
         How the agents move over the horizon (:mod:`planner.token_forecast`): their observed
         velocity, or along the observed lane they drive on.
+    escape_steers : tuple of float
+        Normalised steers in [-1, 1] the guard tries when braking does not escape a hit, the
+        closest to the held steer first; empty: the guard never steers.
+    lane_half_width_m : float
+        How far from the nearest observed lane centreline the ego's centre may be for an
+        escape steer to count as on the road [m].
 
     Raises
     ------
@@ -71,17 +88,26 @@ class GuardConfig:
     emergency_decel: float | None = 5.0
     emergency_horizon_s: float = 3.0
     forecast: str = "cv"
+    escape_steers: tuple[float, ...] = ()
+    lane_half_width_m: float = 2.5
 
     def __post_init__(self) -> None:
         if self.forecast not in FORECASTS:
             raise ValueError(f"forecast must be one of {FORECASTS}, got {self.forecast!r}")
+        offsets = tuple(self.escape_steers)
+        for value in offsets:
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ValueError(f"escape_steers must hold numbers, got {value!r}")
+            if not (np.isfinite(value) and -1 <= value <= 1):
+                raise ValueError(f"escape_steers must lie in [-1, 1], got {value!r}")
+        object.__setattr__(self, "escape_steers", offsets)
         if self.emergency_decel is not None:
             value = self.emergency_decel
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 raise ValueError(f"emergency_decel must be a number or None, got {value!r}")
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f"emergency_decel must be positive and finite, got {value!r}")
-        for name in ("horizon_s", "dt", "margin_m", "emergency_horizon_s"):
+        for name in ("horizon_s", "dt", "margin_m", "emergency_horizon_s", "lane_half_width_m"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 raise ValueError(f"{name} must be a number, got {value!r}")
@@ -269,8 +295,13 @@ def guard_control(
     actuation, model
         The actuation map and bicycle the refinement rolls through.
     lanes : (ndarray, ndarray), optional
-        The observation's lane tokens and mask, for ``config.forecast == "lane"``.
+        The observation's lane tokens and mask, for ``config.forecast == "lane"`` and for
+        ``config.escape_steers`` (without them the guard never steers).
     """
+    if config.escape_steers:
+        return _guard_with_escape(
+            control, agents, agent_mask, speed, config, actuation, model, lanes
+        )
     if control.brake:
         return control, None
     stop = Control(1, 0.0, control.steer)
@@ -283,6 +314,84 @@ def guard_control(
         f"guard: holding the control hits agent {found[1]} in {found[0] * config.dt:.1f} s; braking"
     )
     return stop, reason
+
+
+def _guard_with_escape(
+    control: Control,
+    agents: np.ndarray,
+    agent_mask: np.ndarray,
+    speed: float,
+    config: GuardConfig,
+    actuation: ActuationMap,
+    model: KinematicBicycle,
+    lanes: tuple[np.ndarray, np.ndarray] | None,
+) -> tuple[Control, str | None]:
+    """:func:`guard_control` with the escape steers (module docstring)."""
+    mask = reachable(agents, agent_mask, speed, model.params, config)
+    if not mask.any():
+        return control, None
+    paths = None
+    if config.forecast == "lane":
+        if lanes is None:
+            raise ValueError("the lane-following forecast needs the observation's lanes")
+        paths = lane_following(agents, mask, *lanes, config.steps, config.dt)
+
+    def rollout(candidate: Control) -> tuple[np.ndarray, int | None, int | None]:
+        states = hold_rollout(candidate, speed, config.steps, actuation, model, config.dt)
+        return (states, *first_collision(states, agents, mask, model.params, config, paths))
+
+    _, hit, agent = rollout(control)
+    if hit is None:
+        return control, None
+    when = f"holding the control hits agent {agent} in {hit * config.dt:.1f} s"
+    stop = Control(1, 0.0, control.steer)
+    _, hit_stop, _ = rollout(stop)
+    if not control.brake and hit_stop is None:
+        return stop, f"guard: {when}; braking"
+    if lanes is not None:
+        steers = sorted(config.escape_steers, key=lambda value: abs(value - control.steer))
+        for steer in steers:
+            tries = [Control(1, 0.0, steer)]
+            if not control.brake:
+                tries.insert(0, Control(0, control.throttle, steer))
+            for candidate in tries:
+                states, hit_escape, _ = rollout(candidate)
+                if hit_escape is None and on_lanes(states, *lanes, config.lane_half_width_m):
+                    action = "braking" if candidate.brake else "holding the throttle"
+                    return candidate, f"guard: {when}; {action}, steering {steer:+g}"
+    if not control.brake and hit_stop > hit:
+        return stop, f"guard: {when}; braking"
+    return control, None
+
+
+def on_lanes(
+    states: np.ndarray, lanes: np.ndarray, lane_mask: np.ndarray, half_width: float
+) -> bool:
+    """Return whether every rollout position lies within ``half_width`` of an observed lane.
+
+    Parameters
+    ----------
+    states : ndarray, shape (T+1, >= 2)
+        Ego-frame positions first.
+    lanes : ndarray, shape (M, P, F)
+        Lane polyline tokens (:data:`sim.observation.LANE_FEATURES`), points in driving order.
+    lane_mask : ndarray of bool, shape (M, P)
+    half_width : float
+        Largest distance from a lane's centreline [m].
+    """
+    points = np.asarray(lanes, dtype=float)[..., :2]
+    valid = np.asarray(lane_mask, dtype=bool)
+    segment = valid[:, :-1] & valid[:, 1:]
+    if not segment.any():
+        return False
+    start, end = points[:, :-1][segment], points[:, 1:][segment]  # (S, 2)
+    direction = end - start
+    length2 = np.maximum((direction * direction).sum(-1), 1e-9)
+    xy = np.asarray(states, dtype=float)[:, None, :2]  # (T+1, 1, 2)
+    along = np.clip(((xy - start) * direction).sum(-1) / length2, 0.0, 1.0)
+    nearest = start + along[..., None] * direction
+    distance = np.sqrt(((xy - nearest) ** 2).sum(-1)).min(axis=1)
+    return bool((distance <= half_width).all())
 
 
 def _escaped_hit(

@@ -22,7 +22,7 @@ from learned.pi_traj import ScoreWeights
 from planner.branches import ControlDecoderPolicy, DiffusionRandomPolicy, TrajectoryPIDPolicy
 from planner.comfort import ComfortConfig
 from planner.expert import ExpertPolicy
-from planner.guard import GuardConfig
+from planner.guard import ESCAPE_STEERS, GuardConfig
 from planner.hydranext import (
     DiffusionTrajectoryPolicy,
     HydraNeXtConfig,
@@ -136,6 +136,15 @@ def _emergency(config: HydraNeXtConfig, on: object) -> HydraNeXtConfig:
     )
 
 
+def _escape(config: HydraNeXtConfig, on: object) -> HydraNeXtConfig:
+    if config.guard is None:
+        raise ValueError("the escape steer is part of the guard, which is off")
+    offsets = ESCAPE_STEERS if on else ()
+    return dataclasses.replace(
+        config, guard=dataclasses.replace(config.guard, escape_steers=offsets)
+    )
+
+
 def _forecast(config: HydraNeXtConfig, name: object) -> HydraNeXtConfig:
     if config.guard is None:
         raise ValueError("the forecast is the guard's, which is off")
@@ -180,6 +189,9 @@ VARIANT_KEYS: dict[str, VariantKey] = {
     "guard": VariantKey(_on_off, _guard, "the collision guard: on or off"),
     "emergency": VariantKey(
         _on_off, _emergency, "the guard's 5 m/s^2 emergency brake: on or off (needs the guard)"
+    ),
+    "escape": VariantKey(
+        _on_off, _escape, "the guard steers out of a hit braking cannot escape: on or off"
     ),
     "forecast": VariantKey(
         str, _forecast, "the guard's forecast of the agents: cv or lane (needs the guard)"

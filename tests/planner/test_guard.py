@@ -10,14 +10,17 @@ import pytest
 from dynamics import Control
 from dynamics.geometry import boxes_overlap
 from planner.guard import (
+    ESCAPE_STEERS,
     GuardConfig,
     emergency_accel,
     emergency_brake,
     first_collision,
     guard_control,
+    hold_rollout,
+    on_lanes,
 )
 from planner.refinement import default_models
-from sim.observation import AGENT_FEATURES
+from sim.observation import AGENT_FEATURES, LANE_FEATURES
 
 ACTUATION, BICYCLE = default_models()
 
@@ -283,3 +286,86 @@ def test_emergency_accel_is_the_limit_and_fades_at_standstill():
     assert emergency_accel(0.0, cfg, ACTUATION) == 0.0
     with pytest.raises(ValueError, match="off"):
         emergency_accel(10.0, GuardConfig(emergency_decel=None), ACTUATION)
+
+
+def lane_tokens(*ys: float, points: int = 20, spacing: float = 5.0):
+    """Straight lanes along x at the given lateral offsets, from 20 m behind the ego."""
+    lanes = np.zeros((len(ys), points, len(LANE_FEATURES)))
+    for m, y in enumerate(ys):
+        lanes[m, :, LANE_FEATURES.index("x")] = -20.0 + spacing * np.arange(points)
+        lanes[m, :, LANE_FEATURES.index("y")] = y
+        lanes[m, :, LANE_FEATURES.index("cos_yaw")] = 1.0
+    return lanes, np.ones((len(ys), points), dtype=bool)
+
+
+def test_on_lanes_measures_the_distance_to_the_centrelines():
+    lanes, mask = lane_tokens(0.0, -4.0)
+    on = np.array([[0.0, 0.0], [10.0, -2.4], [30.0, -4.0]])
+    assert on_lanes(on, lanes, mask, 2.5)
+    assert not on_lanes(np.array([[0.0, 0.0], [10.0, 2.6]]), lanes, mask, 2.5)
+    # between two points of a lane counts (the segment, not only its points)
+    assert on_lanes(np.array([[2.5, 2.4]]), lanes, mask, 2.5)
+    assert not on_lanes(on, lanes, np.zeros_like(mask), 2.5)
+
+
+ALONGSIDE = agent_row(0.0, -2.6, vx=20.0)[None]
+"""A car in the lane to the ego's left, level with it and as fast (20 m/s)."""
+
+
+def hits(control: Control, agents: np.ndarray, speed: float, cfg: GuardConfig) -> bool:
+    states = hold_rollout(control, speed, cfg.steps, ACTUATION, BICYCLE, cfg.dt)
+    return (
+        first_collision(states, agents, np.ones(len(agents), bool), BICYCLE.params, cfg)[0]
+        is not None
+    )
+
+
+def test_the_escape_steer_is_the_smallest_change_that_misses_a_car_alongside():
+    drift = Control(0, 0.3, -0.3)  # steering into the car alongside
+    plain = GuardConfig()
+    assert hits(drift, ALONGSIDE, 20.0, plain)
+    assert hits(Control(1, 0.0, -0.3), ALONGSIDE, 20.0, plain)  # braking does not escape
+    lanes = lane_tokens(0.0, -4.0)
+    # without escape steers the guard cannot avoid it: whatever it returns still hits
+    control, _ = guard_control(
+        drift, ALONGSIDE, np.array([True]), 20.0, plain, ACTUATION, BICYCLE, lanes
+    )
+    assert hits(control, ALONGSIDE, 20.0, plain)
+    cfg = GuardConfig(escape_steers=ESCAPE_STEERS)
+    control, reason = guard_control(
+        drift, ALONGSIDE, np.array([True]), 20.0, cfg, ACTUATION, BICYCLE, lanes
+    )
+    assert "steering" in reason and control.steer in ESCAPE_STEERS
+    assert control.brake == 0 and control.throttle == drift.throttle  # holding, not braking
+    assert not hits(control, ALONGSIDE, 20.0, cfg)
+    closer = [s for s in ESCAPE_STEERS if abs(s - drift.steer) < abs(control.steer - drift.steer)]
+    assert closer and all(hits(Control(0, 0.3, s), ALONGSIDE, 20.0, cfg) for s in closer)
+    assert all(hits(Control(1, 0.0, s), ALONGSIDE, 20.0, cfg) for s in closer)
+
+
+def test_the_guard_does_not_steer_off_the_observed_lanes_or_without_them():
+    drift = Control(0, 0.3, -0.3)
+    cfg = GuardConfig(escape_steers=ESCAPE_STEERS)
+    plain = guard_control(
+        drift, ALONGSIDE, np.array([True]), 20.0, GuardConfig(), ACTUATION, BICYCLE
+    )
+    # the only lanes are 4 m and 8 m to the left: no escape keeps the ego on them
+    far = lane_tokens(-4.0, -8.0)
+    assert (
+        guard_control(drift, ALONGSIDE, np.array([True]), 20.0, cfg, ACTUATION, BICYCLE, far)
+        == plain
+    )
+    assert guard_control(drift, ALONGSIDE, np.array([True]), 20.0, cfg, ACTUATION, BICYCLE) == plain
+    # a stopped car ahead is still met by the brake, as without escape steers
+    ahead = agent_row(9.0, 0.0)[None]
+    cruise = Control(0, 0.5, 0.0)
+    got = guard_control(
+        cruise, ahead, np.array([True]), 10.0, cfg, ACTUATION, BICYCLE, lane_tokens(0.0)
+    )
+    assert got[0] == Control(1, 0.0, 0.0) and got[1].endswith("braking")
+
+
+@pytest.mark.parametrize("bad", [(1.5,), (float("nan"),), ("0.1",), (True,)])
+def test_bad_escape_steers_are_named(bad):
+    with pytest.raises(ValueError, match="escape_steers"):
+        GuardConfig(escape_steers=bad)
