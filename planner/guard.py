@@ -44,8 +44,8 @@ _X, _Y, _COS, _SIN, _VX, _VY, _LEN, _WID = (
 )
 
 ESCAPE_STEERS = tuple(round(0.1 * k, 1) for k in range(-5, 6))
-"""Escape steers of ``hydranext@escape=on``: -0.5 to 0.5 by 0.1, normalised (at most half
-the lateral acceleration the actuation map's full steer asks for)."""
+"""The guard's default escape steers (``hydranext@escape=off`` drops them): -0.5 to 0.5 by 0.1,
+normalised (at most half the lateral acceleration the actuation map's full steer asks for)."""
 
 
 @dataclass(frozen=True)
@@ -70,7 +70,7 @@ class GuardConfig:
         velocity, or along the observed lane they drive on.
     escape_steers : tuple of float
         Normalised steers in [-1, 1] the guard tries when braking does not escape a hit, the
-        closest to the held steer first; empty: the guard never steers.
+        closest to the held steer first (:data:`ESCAPE_STEERS`); empty: the guard only brakes.
     lane_half_width_m : float
         How far from the nearest observed lane centreline the ego's centre may be for an
         escape steer to count as on the road [m].
@@ -88,7 +88,7 @@ class GuardConfig:
     emergency_decel: float | None = 5.0
     emergency_horizon_s: float = 3.0
     forecast: str = "cv"
-    escape_steers: tuple[float, ...] = ()
+    escape_steers: tuple[float, ...] = ESCAPE_STEERS
     lane_half_width_m: float = 2.5
 
     def __post_init__(self) -> None:

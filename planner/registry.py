@@ -191,7 +191,9 @@ VARIANT_KEYS: dict[str, VariantKey] = {
         _on_off, _emergency, "the guard's 5 m/s^2 emergency brake: on or off (needs the guard)"
     ),
     "escape": VariantKey(
-        _on_off, _escape, "the guard steers out of a hit braking cannot escape: on or off"
+        _on_off,
+        _escape,
+        "the guard steers out of a hit that braking cannot escape: on or off (needs the guard)",
     ),
     "forecast": VariantKey(
         str, _forecast, "the guard's forecast of the agents: cv or lane (needs the guard)"

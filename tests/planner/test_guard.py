@@ -322,7 +322,7 @@ def hits(control: Control, agents: np.ndarray, speed: float, cfg: GuardConfig) -
 
 def test_the_escape_steer_is_the_smallest_change_that_misses_a_car_alongside():
     drift = Control(0, 0.3, -0.3)  # steering into the car alongside
-    plain = GuardConfig()
+    plain = GuardConfig(escape_steers=())
     assert hits(drift, ALONGSIDE, 20.0, plain)
     assert hits(Control(1, 0.0, -0.3), ALONGSIDE, 20.0, plain)  # braking does not escape
     lanes = lane_tokens(0.0, -4.0)
