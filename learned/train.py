@@ -474,6 +474,11 @@ def train(
             step = int(state["step"])
             if progress:
                 print(f"resuming from step {step}")
+        elif progress:
+            print(
+                f"not resuming {state_path} ({run_key_difference(state.get('run_key'), run_key)}); "
+                "starting from step 0"
+            )
     log_path = work / "log.csv"
     batches = train_set.batches(cfg.batch_size, generator)
     bar = None
@@ -799,6 +804,24 @@ def _resume_config(cfg: TrainConfig) -> dict:
         if record.get(name) == default:
             del record[name]
     return record
+
+
+def run_key_difference(saved: dict | None, current: dict) -> str:
+    """Return why a saved training state cannot resume this run.
+
+    Each setting that differs, as ``"name: saved X, now Y"``, joined by ``"; "``.
+    """
+    if not isinstance(saved, dict):
+        return "it records no run key"
+    flat_saved = {**saved.get("train", {}), **{k: v for k, v in saved.items() if k != "train"}}
+    flat_now = {**current.get("train", {}), **{k: v for k, v in current.items() if k != "train"}}
+    names = sorted(set(flat_saved) | set(flat_now))
+    differ = [
+        f"{name}: saved {flat_saved.get(name)!r}, now {flat_now.get(name)!r}"
+        for name in names
+        if flat_saved.get(name) != flat_now.get(name)
+    ]
+    return "; ".join(differ) if differ else "its run key differs"
 
 
 def _log_writer(path: Path, fresh: bool):

@@ -130,6 +130,18 @@ def test_interrupted_training_resumes(collection, tmp_path, monkeypatch):
     assert record["train"]["steps"] == 6
 
 
+def test_a_training_state_that_cannot_resume_says_which_settings_differ():
+    now = train_mod._resume_config(tiny_config(threads=1))
+    saved = train_mod._resume_config(tiny_config(threads=2, lr=5e-4))
+    why = train_mod.run_key_difference(
+        {"train": saved, "data": "abc"}, {"train": now, "data": "abd"}
+    )
+    assert why == (
+        "data: saved 'abc', now 'abd'; lr: saved 0.0005, now 0.001; threads: saved 2, now 1"
+    )
+    assert train_mod.run_key_difference(None, {"train": now}) == "it records no run key"
+
+
 def test_corrupt_or_mismatched_checkpoint_is_refused(checkpoint, tmp_path):
     import shutil
 
