@@ -17,6 +17,7 @@ import json
 from pathlib import Path
 
 from bench.report import emit
+from hydranext.jobs import policy_dir
 from sim.stats import paired_comparison, wilson_interval
 
 
@@ -39,15 +40,17 @@ def episode_records(run_dir: str | Path, policy: str | None = None) -> dict[tupl
     root = Path(run_dir) / "episodes"
     if not root.is_dir():
         raise ValueError(f"{run_dir}: no episodes/ directory (not an evaluation run?)")
-    policies = sorted(p.name for p in root.iterdir() if p.is_dir())
+    folders = sorted(p.name for p in root.iterdir() if p.is_dir())
     if policy is None:
-        if len(policies) != 1:
-            raise ValueError(f"{run_dir} holds policies {policies}: name one")
-        policy = policies[0]
-    if policy not in policies:
-        raise ValueError(f"{run_dir} has no policy {policy!r} (it has {policies})")
+        if len(folders) != 1:
+            raise ValueError(f"{run_dir} holds policies {folders}: name one")
+        folder = root / folders[0]
+    else:
+        folder = policy_dir(run_dir, policy)
+        if not folder.is_dir():
+            raise ValueError(f"{run_dir} has no policy {policy!r} (it has {folders})")
     records = {}
-    for path in sorted((root / policy).glob("*.json")):
+    for path in sorted(folder.glob("*.json")):
         record = json.loads(path.read_text())
         records[(record["scenario_id"], int(record["seed"]))] = record
     if not records:

@@ -299,8 +299,22 @@ def cached_record(job: Job, out_dir: str | None) -> dict | None:
     return None if cached is None else {**cached, "from_cache": True}
 
 
+def policy_file_name(policy: str) -> str:
+    """Return ``policy`` as one file or directory name.
+
+    A ``/`` (a variant's checkpoint path, ``hydranext@ckpt=checkpoints/paper``) is written
+    ``%2F``, a ``%`` ``%25``.
+    """
+    return policy.replace("%", "%25").replace("/", "%2F")
+
+
+def policy_dir(out_dir: str | Path, policy: str) -> Path:
+    """Return the directory of ``policy``'s episodes in an evaluation output directory."""
+    return Path(out_dir) / "episodes" / policy_file_name(policy)
+
+
 def _cache_path(job: Job, out_dir: str) -> Path:
-    return Path(out_dir) / "episodes" / job.policy / f"{job.key}.json"
+    return policy_dir(out_dir, job.policy) / f"{job.key}.json"
 
 
 def record_of(job: Job, result: EpisodeResult) -> dict:
@@ -326,7 +340,9 @@ def write_cache(
     cache = _cache_path(job, str(out_dir))
     atomic_write(cache.with_suffix(".npz"), lambda tmp: np.savez_compressed(tmp, **arrays))
     if job.video and frames:
-        write_video(frames, Path(out_dir) / "videos" / f"{job.policy}__{job.key}.gif")
+        write_video(
+            frames, Path(out_dir) / "videos" / f"{policy_file_name(job.policy)}__{job.key}.gif"
+        )
     atomic_write_text(cache, dumps(record))
 
 

@@ -60,3 +60,15 @@ def test_errors_name_the_run(tmp_path: Path) -> None:
     with pytest.raises(SystemExit) as exit_info:
         main([str(tmp_path / "nope"), str(tmp_path / "two")])
     assert exit_info.value.code == 2
+
+
+def test_a_variant_naming_a_checkpoint_path_has_one_flat_folder(tmp_path: Path) -> None:
+    from hydranext.jobs import policy_dir, policy_file_name
+
+    name = "hydranext@paper,ckpt=checkpoints/paper"
+    folder = policy_dir(tmp_path, name)
+    assert folder.parent == tmp_path / "episodes" and "/" not in folder.name
+    assert policy_file_name("a%2Fb") != policy_file_name("a/b")  # the quoting is one-to-one
+    write_run(tmp_path, folder.name, [("a", "g", 1, True, 80.0)])
+    write_run(tmp_path, "hydranext", [("a", "g", 1, True, 90.0)])
+    assert episode_records(tmp_path, name)[("a", 1)]["driving_score"] == 80.0
