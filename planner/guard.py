@@ -281,7 +281,7 @@ def guard_control(
     model: KinematicBicycle,
     lanes: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[Control, str | None]:
-    """Return the control to apply and, when the guard brakes, why.
+    """Return the control to apply and, when the guard brakes or steers, why.
 
     Parameters
     ----------
