@@ -94,13 +94,13 @@ class GuardConfig:
     def __post_init__(self) -> None:
         if self.forecast not in FORECASTS:
             raise ValueError(f"forecast must be one of {FORECASTS}, got {self.forecast!r}")
-        offsets = tuple(self.escape_steers)
-        for value in offsets:
+        steers = tuple(self.escape_steers)
+        for value in steers:
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 raise ValueError(f"escape_steers must hold numbers, got {value!r}")
             if not (np.isfinite(value) and -1 <= value <= 1):
                 raise ValueError(f"escape_steers must lie in [-1, 1], got {value!r}")
-        object.__setattr__(self, "escape_steers", offsets)
+        object.__setattr__(self, "escape_steers", steers)
         if self.emergency_decel is not None:
             value = self.emergency_decel
             if isinstance(value, bool) or not isinstance(value, (int, float)):
@@ -327,25 +327,15 @@ def _guard_with_escape(
     lanes: tuple[np.ndarray, np.ndarray] | None,
 ) -> tuple[Control, str | None]:
     """:func:`guard_control` with the escape steers (module docstring)."""
-    mask = reachable(agents, agent_mask, speed, model.params, config)
-    if not mask.any():
+    check = _collision_check(agents, agent_mask, speed, config, model, lanes)
+    if check is None:
         return control, None
-    paths = None
-    if config.forecast == "lane":
-        if lanes is None:
-            raise ValueError("the lane-following forecast needs the observation's lanes")
-        paths = lane_following(agents, mask, *lanes, config.steps, config.dt)
-
-    def rollout(candidate: Control) -> tuple[np.ndarray, int | None, int | None]:
-        states = hold_rollout(candidate, speed, config.steps, actuation, model, config.dt)
-        return (states, *first_collision(states, agents, mask, model.params, config, paths))
-
-    _, hit, agent = rollout(control)
+    _, hit, agent = check(control, actuation)
     if hit is None:
         return control, None
     when = f"holding the control hits agent {agent} in {hit * config.dt:.1f} s"
     stop = Control(1, 0.0, control.steer)
-    _, hit_stop, _ = rollout(stop)
+    _, hit_stop, _ = check(stop, actuation)
     if not control.brake and hit_stop is None:
         return stop, f"guard: {when}; braking"
     if lanes is not None:
@@ -355,7 +345,7 @@ def _guard_with_escape(
             if not control.brake:
                 tries.insert(0, Control(0, control.throttle, steer))
             for candidate in tries:
-                states, hit_escape, _ = rollout(candidate)
+                states, hit_escape, _ = check(candidate, actuation)
                 if hit_escape is None and on_lanes(states, *lanes, config.lane_half_width_m):
                     action = "braking" if candidate.brake else "holding the throttle"
                     return candidate, f"guard: {when}; {action}, steering {steer:+g}"
@@ -412,8 +402,34 @@ def _escaped_hit(
     ``config.forecast`` moves them; ``None`` when ``held`` hits nobody, or ``alternative``
     hits someone as soon or sooner.
     """
-    params = model.params
-    mask = reachable(agents, agent_mask, speed, params, config)
+    check = _collision_check(agents, agent_mask, speed, config, model, lanes)
+    if check is None:
+        return None
+    _, hit, agent = check(held, held_map)
+    if hit is None:
+        return None
+    _, hit_alternative, _ = check(alternative, alternative_map)
+    if hit_alternative is not None and hit_alternative <= hit:
+        return None
+    return hit, agent
+
+
+def _collision_check(
+    agents: np.ndarray,
+    agent_mask: np.ndarray,
+    speed: float,
+    config: GuardConfig,
+    model: KinematicBicycle,
+    lanes: tuple[np.ndarray, np.ndarray] | None,
+):
+    """Return ``check(control, actuation) -> (states, step, agent)``, or ``None``.
+
+    ``check`` holds the control for ``config.steps`` (:func:`hold_rollout`) and returns the
+    rollout with its first collision (:func:`first_collision`) against the agents the ego can
+    reach, moved as ``config.forecast`` says (forecast once, shared by every call). ``None``
+    when no agent is within reach.
+    """
+    mask = reachable(agents, agent_mask, speed, model.params, config)
     if not mask.any():
         return None
     paths = None
@@ -421,15 +437,12 @@ def _escaped_hit(
         if lanes is None:
             raise ValueError("the lane-following forecast needs the observation's lanes")
         paths = lane_following(agents, mask, *lanes, config.steps, config.dt)
-    states = hold_rollout(held, speed, config.steps, held_map, model, config.dt)
-    hit, agent = first_collision(states, agents, mask, params, config, paths)
-    if hit is None:
-        return None
-    states = hold_rollout(alternative, speed, config.steps, alternative_map, model, config.dt)
-    hit_alternative, _ = first_collision(states, agents, mask, params, config, paths)
-    if hit_alternative is not None and hit_alternative <= hit:
-        return None
-    return hit, agent
+
+    def check(control: Control, actuation: ActuationMap):
+        states = hold_rollout(control, speed, config.steps, actuation, model, config.dt)
+        return (states, *first_collision(states, agents, mask, model.params, config, paths))
+
+    return check
 
 
 def emergency_brake(

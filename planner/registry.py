@@ -139,9 +139,9 @@ def _emergency(config: HydraNeXtConfig, on: object) -> HydraNeXtConfig:
 def _escape(config: HydraNeXtConfig, on: object) -> HydraNeXtConfig:
     if config.guard is None:
         raise ValueError("the escape steer is part of the guard, which is off")
-    offsets = ESCAPE_STEERS if on else ()
+    steers = ESCAPE_STEERS if on else ()
     return dataclasses.replace(
-        config, guard=dataclasses.replace(config.guard, escape_steers=offsets)
+        config, guard=dataclasses.replace(config.guard, escape_steers=steers)
     )
 
 

@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from bench.compare_runs import compare, episode_records, main
+from hydranext.jobs import policy_dir, policy_file_name
 
 
 def write_run(root: Path, policy: str, episodes: list[tuple[str, str, int, bool, float]]) -> Path:
@@ -63,8 +64,6 @@ def test_errors_name_the_run(tmp_path: Path) -> None:
 
 
 def test_a_variant_naming_a_checkpoint_path_has_one_flat_folder(tmp_path: Path) -> None:
-    from hydranext.jobs import policy_dir, policy_file_name
-
     name = "hydranext@paper,ckpt=checkpoints/paper"
     folder = policy_dir(tmp_path, name)
     assert folder.parent == tmp_path / "episodes" and "/" not in folder.name

@@ -331,7 +331,8 @@ def test_the_escape_steer_is_the_smallest_change_that_misses_a_car_alongside():
         drift, ALONGSIDE, np.array([True]), 20.0, plain, ACTUATION, BICYCLE, lanes
     )
     assert hits(control, ALONGSIDE, 20.0, plain)
-    cfg = GuardConfig(escape_steers=ESCAPE_STEERS)
+    cfg = GuardConfig()
+    assert cfg.escape_steers == ESCAPE_STEERS  # the default
     control, reason = guard_control(
         drift, ALONGSIDE, np.array([True]), 20.0, cfg, ACTUATION, BICYCLE, lanes
     )
@@ -347,7 +348,7 @@ def test_the_guard_does_not_steer_off_the_observed_lanes_or_without_them():
     drift = Control(0, 0.3, -0.3)
     cfg = GuardConfig(escape_steers=ESCAPE_STEERS)
     plain = guard_control(
-        drift, ALONGSIDE, np.array([True]), 20.0, GuardConfig(), ACTUATION, BICYCLE
+        drift, ALONGSIDE, np.array([True]), 20.0, GuardConfig(escape_steers=()), ACTUATION, BICYCLE
     )
     # the only lanes are 4 m and 8 m to the left: no escape keeps the ego on them
     far = lane_tokens(-4.0, -8.0)
