@@ -37,6 +37,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import os
 import time
 from dataclasses import dataclass, field
@@ -239,6 +240,9 @@ class HydraNeXtConfig:
     score_weights : ScoreWeights or None
         pi_traj's inference-score weights; the checkpoint's calibrated ones when ``None``
         (``ScoreWeights()`` are the public release's: 0.5 on imitation, 0.1 on each metric).
+    right_of_way_weight : float or None
+        Replaces the right-of-way head's weight in whichever score weights are in use (those
+        of ``score_weights`` or the checkpoint's); ``None`` keeps it.
     sync_tracker : bool
         Tell T's tracker the input that was applied each step (it integrates its own output,
         while the car follows the ensemble); ``False`` lets its state drift, as before the
@@ -257,6 +261,7 @@ class HydraNeXtConfig:
     t_brake: str = "tracker"
     guard: GuardConfig | None = field(default_factory=GuardConfig)
     score_weights: ScoreWeights | None = None
+    right_of_way_weight: float | None = None
     sync_tracker: bool = True
     comfort: ComfortConfig | None = None
 
@@ -269,6 +274,15 @@ class HydraNeXtConfig:
         if self.score_weights is not None and not isinstance(self.score_weights, ScoreWeights):
             raise ValueError(
                 f"score_weights must be ScoreWeights or None, got {self.score_weights!r}"
+            )
+        weight = self.right_of_way_weight
+        if weight is not None and (
+            isinstance(weight, bool)
+            or not isinstance(weight, int | float)
+            or not (math.isfinite(weight) and weight >= 0)
+        ):
+            raise ValueError(
+                f"right_of_way_weight must be a finite number >= 0 or None, got {weight!r}"
             )
         if not isinstance(self.sync_tracker, bool):
             raise ValueError(f"sync_tracker must be a bool, got {self.sync_tracker!r}")
@@ -552,7 +566,12 @@ class HydraNeXtPolicy(ProposalSampling, LearnedPolicy):
     def _trajectories(self, scene) -> tuple[np.ndarray, np.ndarray]:
         """pi_traj's selected anchors ``(B,)`` and their ego-frame waypoints ``(B, 6, 2)``."""
         decoder = self.model.pi_traj
-        index, traj = decoder.select(decoder(*scene), self.config.score_weights)
+        weights = self.config.score_weights
+        if self.config.right_of_way_weight is not None:
+            weights = dataclasses.replace(
+                weights or decoder.cfg.score, right_of_way=self.config.right_of_way_weight
+            )
+        index, traj = decoder.select(decoder(*scene), weights)
         return index.numpy(), traj.numpy().astype(float)
 
     def _control_batch(self, scene) -> np.ndarray:

@@ -145,6 +145,14 @@ def _escape(config: HydraNeXtConfig, on: object) -> HydraNeXtConfig:
     )
 
 
+def _escape_lane(config: HydraNeXtConfig, half_width: object) -> HydraNeXtConfig:
+    if config.guard is None:
+        raise ValueError("the escape steer is part of the guard, which is off")
+    return dataclasses.replace(
+        config, guard=dataclasses.replace(config.guard, lane_half_width_m=half_width)
+    )
+
+
 def _forecast(config: HydraNeXtConfig, name: object) -> HydraNeXtConfig:
     if config.guard is None:
         raise ValueError("the forecast is the guard's, which is off")
@@ -195,12 +203,18 @@ VARIANT_KEYS: dict[str, VariantKey] = {
         _escape,
         "the guard steers out of a hit that braking cannot escape: on or off (needs the guard)",
     ),
+    "escape_lane": VariantKey(
+        float,
+        _escape_lane,
+        "how far from an observed lane centreline an escape steer may take the ego [m]",
+    ),
     "forecast": VariantKey(
         str, _forecast, "the guard's forecast of the agents: cv or lane (needs the guard)"
     ),
     "score": VariantKey(
         _score, _field("score_weights"), "pi_traj's score weights: release or checkpoint"
     ),
+    "row": VariantKey(float, _field("right_of_way_weight"), "pi_traj's right-of-way score weight"),
     "sync": VariantKey(
         _on_off, _field("sync_tracker"), "feed the applied input back to T's tracker: on or off"
     ),

@@ -14,6 +14,7 @@ import sim.scenarios
 from controllers.mpc_common import SolveResult
 from dynamics import Control
 from hydranext.collect import CollectConfig, collect
+from learned.pi_traj import ScoreWeights
 from learned.train import TrainConfig, train
 from planner.guard import GuardConfig
 from planner.hydranext import (
@@ -406,3 +407,35 @@ def test_comfort_stage_drives_physical_commands_within_the_jerk_bound(checkpoint
     rough = np.abs(np.diff(np.diff(plain.trace.states[:, 3]) / 0.1)[:-1]) / 0.1
     assert jerk.max() <= ComfortConfig().max_jerk + 0.5
     assert jerk.max() <= rough.max()
+
+
+@pytest.mark.parametrize("score_weights", [None, ScoreWeights()])
+def test_right_of_way_weight_replaces_only_that_weight(checkpoint, scene, score_weights):
+    """``right_of_way_weight`` changes that one weight of the weights in use, nothing else."""
+    observation, context = scene
+    seen = []
+    for weight in (None, 3.0):
+        config = dataclasses.replace(PAPER, score_weights=score_weights, right_of_way_weight=weight)
+        policy = HydraNeXtPolicy(config, checkpoint)
+        decoder = policy.model.pi_traj
+        original = decoder.select
+
+        def spy(outputs, weights=None, original=original):
+            seen.append(weights)
+            return original(outputs, weights)
+
+        decoder.select = spy
+        try:
+            policy.reset(context)
+            policy.act(observation, context)
+        finally:
+            decoder.select = original
+    base = score_weights or policy.model.pi_traj.cfg.score
+    assert seen[0] is score_weights
+    assert seen[-1] == dataclasses.replace(base, right_of_way=3.0)
+
+
+@pytest.mark.parametrize("bad", [-0.1, float("nan"), True, "1"])
+def test_bad_right_of_way_weight_is_named(bad):
+    with pytest.raises(ValueError, match="right_of_way_weight"):
+        HydraNeXtConfig(right_of_way_weight=bad)
