@@ -240,9 +240,10 @@ class HydraNeXtConfig:
     score_weights : ScoreWeights or None
         pi_traj's inference-score weights; the checkpoint's calibrated ones when ``None``
         (``ScoreWeights()`` are the public release's: 0.5 on imitation, 0.1 on each metric).
-    right_of_way_weight : float or None
-        Replaces the right-of-way head's weight in whichever score weights are in use (those
-        of ``score_weights`` or the checkpoint's); ``None`` keeps it.
+    score_overrides : tuple of (str, float)
+        ``(name, weight)`` pairs that replace single weights (names of
+        :class:`~learned.pi_traj.ScoreWeights` fields) in whichever score weights are in use,
+        those of ``score_weights`` or the checkpoint's; empty keeps them.
     sync_tracker : bool
         Tell T's tracker the input that was applied each step (it integrates its own output,
         while the car follows the ensemble); ``False`` lets its state drift, as before the
@@ -261,7 +262,7 @@ class HydraNeXtConfig:
     t_brake: str = "tracker"
     guard: GuardConfig | None = field(default_factory=GuardConfig)
     score_weights: ScoreWeights | None = None
-    right_of_way_weight: float | None = None
+    score_overrides: tuple[tuple[str, float], ...] = ()
     sync_tracker: bool = True
     comfort: ComfortConfig | None = None
 
@@ -275,15 +276,24 @@ class HydraNeXtConfig:
             raise ValueError(
                 f"score_weights must be ScoreWeights or None, got {self.score_weights!r}"
             )
-        weight = self.right_of_way_weight
-        if weight is not None and (
-            isinstance(weight, bool)
-            or not isinstance(weight, int | float)
-            or not (math.isfinite(weight) and weight >= 0)
-        ):
-            raise ValueError(
-                f"right_of_way_weight must be a finite number >= 0 or None, got {weight!r}"
-            )
+        names = {f.name for f in dataclasses.fields(ScoreWeights)}
+        for pair in self.score_overrides:
+            if not (isinstance(pair, tuple) and len(pair) == 2):
+                raise ValueError(f"score_overrides must hold (name, weight) pairs, got {pair!r}")
+            name, weight = pair
+            if name not in names:
+                raise ValueError(
+                    f"score_overrides names {name!r}, not a score weight ({sorted(names)})"
+                )
+            if (
+                isinstance(weight, bool)
+                or not isinstance(weight, int | float)
+                or not (math.isfinite(weight) and weight >= 0)
+            ):
+                raise ValueError(
+                    f"score_overrides: the weight of {name!r} must be a finite number >= 0, "
+                    f"got {weight!r}"
+                )
         if not isinstance(self.sync_tracker, bool):
             raise ValueError(f"sync_tracker must be a bool, got {self.sync_tracker!r}")
         if self.comfort is not None and not isinstance(self.comfort, ComfortConfig):
@@ -567,9 +577,9 @@ class HydraNeXtPolicy(ProposalSampling, LearnedPolicy):
         """pi_traj's selected anchors ``(B,)`` and their ego-frame waypoints ``(B, 6, 2)``."""
         decoder = self.model.pi_traj
         weights = self.config.score_weights
-        if self.config.right_of_way_weight is not None:
+        if self.config.score_overrides:
             weights = dataclasses.replace(
-                weights or decoder.cfg.score, right_of_way=self.config.right_of_way_weight
+                weights or decoder.cfg.score, **dict(self.config.score_overrides)
             )
         index, traj = decoder.select(decoder(*scene), weights)
         return index.numpy(), traj.numpy().astype(float)

@@ -122,6 +122,14 @@ def _score(value: str) -> ScoreWeights | None:
     return ScoreWeights() if value == "release" else None
 
 
+def _score_weight(name: str) -> Callable[[HydraNeXtConfig, object], HydraNeXtConfig]:
+    def apply(config: HydraNeXtConfig, weight: object) -> HydraNeXtConfig:
+        kept = tuple(pair for pair in config.score_overrides if pair[0] != name)
+        return dataclasses.replace(config, score_overrides=(*kept, (name, weight)))
+
+    return apply
+
+
 def _guard(config: HydraNeXtConfig, on: object) -> HydraNeXtConfig:
     guard = (config.guard or GuardConfig()) if on else None
     return dataclasses.replace(config, guard=guard)
@@ -150,6 +158,14 @@ def _escape_lane(config: HydraNeXtConfig, half_width: object) -> HydraNeXtConfig
         raise ValueError("the escape steer is part of the guard, which is off")
     return dataclasses.replace(
         config, guard=dataclasses.replace(config.guard, lane_half_width_m=half_width)
+    )
+
+
+def _unavoidable(config: HydraNeXtConfig, on: object) -> HydraNeXtConfig:
+    if config.guard is None:
+        raise ValueError("the brake for an unavoidable hit is the guard's, which is off")
+    return dataclasses.replace(
+        config, guard=dataclasses.replace(config.guard, brake_unavoidable=on)
     )
 
 
@@ -208,13 +224,25 @@ VARIANT_KEYS: dict[str, VariantKey] = {
         _escape_lane,
         "how far from an observed lane centreline an escape steer may take the ego [m]",
     ),
+    "unavoidable": VariantKey(
+        _on_off,
+        _unavoidable,
+        "the guard brakes for a car ahead it cannot escape (a slower impact): on or off",
+    ),
     "forecast": VariantKey(
         str, _forecast, "the guard's forecast of the agents: cv or lane (needs the guard)"
     ),
     "score": VariantKey(
         _score, _field("score_weights"), "pi_traj's score weights: release or checkpoint"
     ),
-    "row": VariantKey(float, _field("right_of_way_weight"), "pi_traj's right-of-way score weight"),
+    **{
+        f"w_{weight.name}": VariantKey(
+            float,
+            _score_weight(weight.name),
+            f"pi_traj's {weight.name.replace('_', ' ')} score weight (replaces the one in use)",
+        )
+        for weight in dataclasses.fields(ScoreWeights)
+    },
     "sync": VariantKey(
         _on_off, _field("sync_tracker"), "feed the applied input back to T's tracker: on or off"
     ),

@@ -410,12 +410,12 @@ def test_comfort_stage_drives_physical_commands_within_the_jerk_bound(checkpoint
 
 
 @pytest.mark.parametrize("score_weights", [None, ScoreWeights()])
-def test_right_of_way_weight_replaces_only_that_weight(checkpoint, scene, score_weights):
-    """``right_of_way_weight`` changes that one weight of the weights in use, nothing else."""
+def test_score_overrides_replace_only_those_weights(checkpoint, scene, score_weights):
+    """``score_overrides`` change the named weights of the weights in use, nothing else."""
     observation, context = scene
     seen = []
-    for weight in (None, 3.0):
-        config = dataclasses.replace(PAPER, score_weights=score_weights, right_of_way_weight=weight)
+    for overrides in ((), (("right_of_way", 3.0), ("progress", 0.0))):
+        config = dataclasses.replace(PAPER, score_weights=score_weights, score_overrides=overrides)
         policy = HydraNeXtPolicy(config, checkpoint)
         decoder = policy.model.pi_traj
         original = decoder.select
@@ -432,10 +432,19 @@ def test_right_of_way_weight_replaces_only_that_weight(checkpoint, scene, score_
             decoder.select = original
     base = score_weights or policy.model.pi_traj.cfg.score
     assert seen[0] is score_weights
-    assert seen[-1] == dataclasses.replace(base, right_of_way=3.0)
+    assert seen[-1] == dataclasses.replace(base, right_of_way=3.0, progress=0.0)
 
 
-@pytest.mark.parametrize("bad", [-0.1, float("nan"), True, "1"])
-def test_bad_right_of_way_weight_is_named(bad):
-    with pytest.raises(ValueError, match="right_of_way_weight"):
-        HydraNeXtConfig(right_of_way_weight=bad)
+@pytest.mark.parametrize(
+    ("bad", "named"),
+    [
+        ((("right_of_way", -0.1),), "'right_of_way'.*-0.1"),
+        ((("progress", float("nan")),), "'progress'.*nan"),
+        ((("progress", True),), "'progress'.*True"),
+        ((("comfort", 1.0),), "'comfort', not a score weight"),
+        (("progress",), "pairs, got 'progress'"),
+    ],
+)
+def test_bad_score_overrides_are_named(bad, named):
+    with pytest.raises(ValueError, match=named):
+        HydraNeXtConfig(score_overrides=bad)

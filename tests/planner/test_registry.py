@@ -31,8 +31,18 @@ def test_variant_settings_reach_the_planner():
         parse_policy_name("hydranext@tbrake=never")
     assert policy.config.guard == GuardConfig()  # on by default
     assert make_policy("hydranext@guard=off").config.guard is None
-    assert make_policy("hydranext@row=2").config.right_of_way_weight == 2.0
+    assert make_policy("hydranext@w_right_of_way=2").config.score_overrides == (
+        ("right_of_way", 2.0),
+    )
+    assert make_policy("hydranext@w_progress=0.1,w_imitation=1").config.score_overrides == (
+        ("progress", 0.1),
+        ("imitation", 1.0),
+    )
     assert make_policy("hydranext@escape_lane=1.5").config.guard.lane_half_width_m == 1.5
+    assert policy.config.guard.brake_unavoidable
+    assert not make_policy("hydranext@unavoidable=off").config.guard.brake_unavoidable
+    with pytest.raises(ValueError, match="guard"):
+        make_policy("hydranext@guard=off,unavoidable=on")
     with pytest.raises(ValueError, match="guard"):
         parse_policy_name("hydranext@guard=maybe")
 
@@ -93,7 +103,7 @@ def test_learned_policies_are_versioned_by_the_checkpoint_and_config(tmp_path):
         ("hydranext@proposals=x", r"'proposals'.*'x' \(proposal_source must be one of"),
         ("hydranext@brake=1.5", r"'brake'.*'1.5'"),
         ("hydranext@tracker=stanley", r"'tracker'.*'stanley' \(tracker must be one of pid, lqr"),
-        ("hydranext@row=-1", r"'row'.*'-1' \(right_of_way_weight must be a finite number"),
+        ("hydranext@w_progress=-1", r"'w_progress'.*'-1' \(score_overrides: the weight of"),
         ("hydranext@escape_lane=0", r"'escape_lane'.*'0' \(lane_half_width_m must be positive"),
         ("hydranext@guard=off,escape_lane=1", "part of the guard"),
         ("hydranext@tau=1,tau=2", "given twice"),
