@@ -14,7 +14,9 @@ an occupied lane, where a ramp joins): the brake keeps the steer, and the overla
 With ``GuardConfig.escape_steers`` the guard then also tries the held control and the brake
 with each of those steers in turn, the closest to the held steer first, and takes the first that
 hits nobody within the horizon and keeps the ego on the observed lanes: the smallest change of
-steer that escapes. Only when none does, it brakes as before if that hits later.
+steer that escapes. Only when none does, it brakes as before if that hits later, and also when
+the brake hits as soon but what it hits is ahead of the ego (``brake_unavoidable``): an
+unavoidable impact with a car ahead is slower for every step braked.
 
 The emergency brake (:func:`emergency_brake`) decides how hard a brake is: the actuation map's
 ``brake = 1`` decelerates at 4 m/s^2, inside the comfort bound the learned decoders were trained
@@ -74,6 +76,11 @@ class GuardConfig:
     lane_half_width_m : float
         How far from the nearest observed lane centreline the ego's centre may be for an
         escape steer to count as on the road [m].
+    brake_unavoidable : bool
+        When neither braking nor an escape steer avoids a hit, brake also if braking hits as
+        soon as holding does, provided what the brake hits is ahead of the ego (braking lowers
+        the impact speed there; from behind it would raise it). Off: brake only when braking
+        hits later (the guard then released the brake just before an unavoidable impact).
 
     Raises
     ------
@@ -90,8 +97,11 @@ class GuardConfig:
     forecast: str = "cv"
     escape_steers: tuple[float, ...] = ESCAPE_STEERS
     lane_half_width_m: float = 2.5
+    brake_unavoidable: bool = True
 
     def __post_init__(self) -> None:
+        if not isinstance(self.brake_unavoidable, bool):
+            raise ValueError(f"brake_unavoidable must be a bool, got {self.brake_unavoidable!r}")
         if self.forecast not in FORECASTS:
             raise ValueError(f"forecast must be one of {FORECASTS}, got {self.forecast!r}")
         steers = tuple(self.escape_steers)
@@ -298,35 +308,6 @@ def guard_control(
         The observation's lane tokens and mask, for ``config.forecast == "lane"`` and for
         ``config.escape_steers`` (without them the guard never steers).
     """
-    if config.escape_steers:
-        return _guard_with_escape(
-            control, agents, agent_mask, speed, config, actuation, model, lanes
-        )
-    if control.brake:
-        return control, None
-    stop = Control(1, 0.0, control.steer)
-    found = _escaped_hit(
-        control, stop, actuation, actuation, agents, agent_mask, speed, config, model, lanes
-    )
-    if found is None:
-        return control, None
-    reason = (
-        f"guard: holding the control hits agent {found[1]} in {found[0] * config.dt:.1f} s; braking"
-    )
-    return stop, reason
-
-
-def _guard_with_escape(
-    control: Control,
-    agents: np.ndarray,
-    agent_mask: np.ndarray,
-    speed: float,
-    config: GuardConfig,
-    actuation: ActuationMap,
-    model: KinematicBicycle,
-    lanes: tuple[np.ndarray, np.ndarray] | None,
-) -> tuple[Control, str | None]:
-    """:func:`guard_control` with the escape steers (module docstring)."""
     check = _collision_check(agents, agent_mask, speed, config, model, lanes)
     if check is None:
         return control, None
@@ -335,7 +316,7 @@ def _guard_with_escape(
         return control, None
     when = f"holding the control hits agent {agent} in {hit * config.dt:.1f} s"
     stop = Control(1, 0.0, control.steer)
-    _, hit_stop, _ = check(stop, actuation)
+    _, hit_stop, agent_stop = check(stop, actuation)
     if not control.brake and hit_stop is None:
         return stop, f"guard: {when}; braking"
     if lanes is not None:
@@ -351,6 +332,9 @@ def _guard_with_escape(
                     return candidate, f"guard: {when}; {action}, steering {steer:+g}"
     if not control.brake and hit_stop > hit:
         return stop, f"guard: {when}; braking"
+    if not control.brake and config.brake_unavoidable and hit_stop == hit:
+        if agents[agent_stop, _X] > 0:
+            return stop, f"guard: {when}; braking (unavoidable: a slower impact)"
     return control, None
 
 

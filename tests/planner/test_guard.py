@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -370,3 +371,43 @@ def test_the_guard_does_not_steer_off_the_observed_lanes_or_without_them():
 def test_bad_escape_steers_are_named(bad):
     with pytest.raises(ValueError, match="escape_steers"):
         GuardConfig(escape_steers=bad)
+
+
+def first_hit_step(control: Control, agents: np.ndarray, speed: float, cfg: GuardConfig):
+    states = hold_rollout(control, speed, cfg.steps, ACTUATION, BICYCLE, cfg.dt)
+    return first_collision(states, agents, np.ones(len(agents), bool), BICYCLE.params, cfg)[0]
+
+
+def test_the_guard_brakes_into_an_unavoidable_hit_ahead_and_not_behind():
+    cruise = Control(0, 0.3, 0.0)
+    cfg = GuardConfig()
+    # a stopped car 0.6 m beyond the bumpers and margins at 20 m/s: holding and braking both
+    # overlap it at the first step (Euler: the position moves before the brake acts)
+    ahead = agent_row(6.0, 0.0)[None]
+    assert first_hit_step(cruise, ahead, 20.0, cfg) == 1
+    assert first_hit_step(Control(1, 0.0, 0.0), ahead, 20.0, cfg) == 1
+    for lanes in (None, lane_tokens(0.0, -4.0)):
+        control, reason = guard_control(
+            cruise, ahead, np.array([True]), 20.0, cfg, ACTUATION, BICYCLE, lanes
+        )
+        assert control == Control(1, 0.0, 0.0) and "unavoidable" in reason
+        # the ablation keeps the held control, as before
+        off = dataclasses.replace(cfg, brake_unavoidable=False)
+        assert guard_control(
+            cruise, ahead, np.array([True]), 20.0, off, ACTUATION, BICYCLE, lanes
+        ) == (cruise, None)
+    # the same overlap from behind (a car 6 m back closing at 40 m/s): braking would only
+    # make the rear impact harder, so the held control stays
+    behind = agent_row(-6.0, 0.0, vx=40.0)[None]
+    assert first_hit_step(cruise, behind, 20.0, cfg) == first_hit_step(
+        Control(1, 0.0, 0.0), behind, 20.0, cfg
+    )
+    assert guard_control(cruise, behind, np.array([True]), 20.0, cfg, ACTUATION, BICYCLE) == (
+        cruise,
+        None,
+    )
+
+
+def test_brake_unavoidable_must_be_a_bool():
+    with pytest.raises(ValueError, match="brake_unavoidable.*'yes'"):
+        GuardConfig(brake_unavoidable="yes")
