@@ -169,6 +169,12 @@ def _unavoidable(config: HydraNeXtConfig, on: object) -> HydraNeXtConfig:
     )
 
 
+def _guard_horizon(config: HydraNeXtConfig, seconds: object) -> HydraNeXtConfig:
+    if config.guard is None:
+        raise ValueError("the horizon is the guard's, which is off")
+    return dataclasses.replace(config, guard=dataclasses.replace(config.guard, horizon_s=seconds))
+
+
 def _forecast(config: HydraNeXtConfig, name: object) -> HydraNeXtConfig:
     if config.guard is None:
         raise ValueError("the forecast is the guard's, which is off")
@@ -228,6 +234,9 @@ VARIANT_KEYS: dict[str, VariantKey] = {
         _on_off,
         _unavoidable,
         "the guard brakes for a car ahead it cannot escape (a slower impact): on or off",
+    ),
+    "guard_horizon": VariantKey(
+        float, _guard_horizon, "how long the guard holds the control against the agents [s]"
     ),
     "forecast": VariantKey(
         str, _forecast, "the guard's forecast of the agents: cv or lane (needs the guard)"

@@ -40,6 +40,7 @@ def test_variant_settings_reach_the_planner():
     )
     assert make_policy("hydranext@escape_lane=1.5").config.guard.lane_half_width_m == 1.5
     assert policy.config.guard.brake_unavoidable
+    assert make_policy("hydranext@guard_horizon=2").config.guard.horizon_s == 2.0
     assert not make_policy("hydranext@unavoidable=off").config.guard.brake_unavoidable
     with pytest.raises(ValueError, match="guard"):
         make_policy("hydranext@guard=off,unavoidable=on")
