@@ -332,9 +332,9 @@ def guard_control(
                     return candidate, f"guard: {when}; {action}, steering {steer:+g}"
     if not control.brake and hit_stop > hit:
         return stop, f"guard: {when}; braking"
-    if not control.brake and config.brake_unavoidable and hit_stop == hit:
-        if agents[agent_stop, _X] > 0:
-            return stop, f"guard: {when}; braking (unavoidable: a slower impact)"
+    ahead = agents[agent_stop, _X] > 0
+    if not control.brake and config.brake_unavoidable and hit_stop == hit and ahead:
+        return stop, f"guard: {when}; braking (unavoidable: a slower impact)"
     return control, None
 
 

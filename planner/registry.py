@@ -135,50 +135,18 @@ def _guard(config: HydraNeXtConfig, on: object) -> HydraNeXtConfig:
     return dataclasses.replace(config, guard=guard)
 
 
-def _emergency(config: HydraNeXtConfig, on: object) -> HydraNeXtConfig:
-    if config.guard is None:
-        raise ValueError("the emergency brake is part of the guard, which is off")
-    decel = GuardConfig().emergency_decel if on else None
-    return dataclasses.replace(
-        config, guard=dataclasses.replace(config.guard, emergency_decel=decel)
-    )
+def _guard_field(
+    name: str, off_error: str, value: Callable[[object], object] = lambda parsed: parsed
+) -> Callable[[HydraNeXtConfig, object], HydraNeXtConfig]:
+    """Set the guard's field ``name`` to ``value(parsed)``; ``off_error`` when the guard is off."""
 
+    def apply(config: HydraNeXtConfig, parsed: object) -> HydraNeXtConfig:
+        if config.guard is None:
+            raise ValueError(off_error)
+        guard = dataclasses.replace(config.guard, **{name: value(parsed)})
+        return dataclasses.replace(config, guard=guard)
 
-def _escape(config: HydraNeXtConfig, on: object) -> HydraNeXtConfig:
-    if config.guard is None:
-        raise ValueError("the escape steer is part of the guard, which is off")
-    steers = ESCAPE_STEERS if on else ()
-    return dataclasses.replace(
-        config, guard=dataclasses.replace(config.guard, escape_steers=steers)
-    )
-
-
-def _escape_lane(config: HydraNeXtConfig, half_width: object) -> HydraNeXtConfig:
-    if config.guard is None:
-        raise ValueError("the escape steer is part of the guard, which is off")
-    return dataclasses.replace(
-        config, guard=dataclasses.replace(config.guard, lane_half_width_m=half_width)
-    )
-
-
-def _unavoidable(config: HydraNeXtConfig, on: object) -> HydraNeXtConfig:
-    if config.guard is None:
-        raise ValueError("the brake for an unavoidable hit is the guard's, which is off")
-    return dataclasses.replace(
-        config, guard=dataclasses.replace(config.guard, brake_unavoidable=on)
-    )
-
-
-def _guard_horizon(config: HydraNeXtConfig, seconds: object) -> HydraNeXtConfig:
-    if config.guard is None:
-        raise ValueError("the horizon is the guard's, which is off")
-    return dataclasses.replace(config, guard=dataclasses.replace(config.guard, horizon_s=seconds))
-
-
-def _forecast(config: HydraNeXtConfig, name: object) -> HydraNeXtConfig:
-    if config.guard is None:
-        raise ValueError("the forecast is the guard's, which is off")
-    return dataclasses.replace(config, guard=dataclasses.replace(config.guard, forecast=name))
+    return apply
 
 
 @dataclass(frozen=True)
@@ -218,28 +186,44 @@ VARIANT_KEYS: dict[str, VariantKey] = {
     "tbrake": VariantKey(str, _field("t_brake"), "T's brake vote: tracker or tcp"),
     "guard": VariantKey(_on_off, _guard, "the collision guard: on or off"),
     "emergency": VariantKey(
-        _on_off, _emergency, "the guard's 5 m/s^2 emergency brake: on or off (needs the guard)"
+        _on_off,
+        _guard_field(
+            "emergency_decel",
+            "the emergency brake is part of the guard, which is off",
+            lambda on: GuardConfig().emergency_decel if on else None,
+        ),
+        "the guard's 5 m/s^2 emergency brake: on or off (needs the guard)",
     ),
     "escape": VariantKey(
         _on_off,
-        _escape,
+        _guard_field(
+            "escape_steers",
+            "the escape steer is part of the guard, which is off",
+            lambda on: ESCAPE_STEERS if on else (),
+        ),
         "the guard steers out of a hit that braking cannot escape: on or off (needs the guard)",
     ),
     "escape_lane": VariantKey(
         float,
-        _escape_lane,
+        _guard_field("lane_half_width_m", "the escape steer is part of the guard, which is off"),
         "how far from an observed lane centreline an escape steer may take the ego [m]",
     ),
     "unavoidable": VariantKey(
         _on_off,
-        _unavoidable,
+        _guard_field(
+            "brake_unavoidable", "the brake for an unavoidable hit is the guard's, which is off"
+        ),
         "the guard brakes for a car ahead it cannot escape (a slower impact): on or off",
     ),
     "guard_horizon": VariantKey(
-        float, _guard_horizon, "how long the guard holds the control against the agents [s]"
+        float,
+        _guard_field("horizon_s", "the horizon is the guard's, which is off"),
+        "how long the guard holds the control against the agents [s]",
     ),
     "forecast": VariantKey(
-        str, _forecast, "the guard's forecast of the agents: cv or lane (needs the guard)"
+        str,
+        _guard_field("forecast", "the forecast is the guard's, which is off"),
+        "the guard's forecast of the agents: cv or lane (needs the guard)",
     ),
     "score": VariantKey(
         _score, _field("score_weights"), "pi_traj's score weights: release or checkpoint"
