@@ -18,6 +18,15 @@ steer that escapes. Only when none does, it brakes as before if that hits later,
 the brake hits as soon but what it hits is ahead of the ego (``brake_unavoidable``): an
 unavoidable impact with a car ahead is slower for every step braked.
 
+A leader that brakes hard is seen late by a one-second constant-velocity check: at 25 m/s, 10 m
+behind a car that brakes at 6 m/s^2, the hit is inside one second only when braking no longer
+avoids it. With ``GuardConfig.follow_horizon_s`` the guard also holds an unchanged control for
+that longer horizon against the leaders alone (agents ahead of the ego, within
+``follow_lateral_m`` of its heading line, driving its way) and brakes when that hits one and the
+brake hits it later, or not at all (or as soon, with ``brake_unavoidable``). Only the leaders:
+held for long, the control's steer is a poor forecast of the ego's own lane change, and the cars
+of a target lane along that arc would make it brake behind a slow car it is overtaking.
+
 The emergency brake (:func:`emergency_brake`) decides how hard a brake is: the actuation map's
 ``brake = 1`` decelerates at 4 m/s^2, inside the comfort bound the learned decoders were trained
 with, while the vehicle (and highway-env's ``ContinuousAction``) can decelerate at 5 m/s^2. When
@@ -81,6 +90,12 @@ class GuardConfig:
         soon as holding does, provided what the brake hits is ahead of the ego (braking lowers
         the impact speed there; from behind it would raise it). Off: brake only when braking
         hits later (the guard then released the brake just before an unavoidable impact).
+    follow_horizon_s : float or None
+        How long the control is held against the leaders alone, when the check of
+        ``horizon_s`` leaves it unchanged [s]; ``None``: no such check.
+    follow_lateral_m : float
+        How far from the ego's heading line (ego frame, ``|y|``) an agent ahead may be to count
+        as a leader [m]; a leader also heads within 45 degrees of the ego.
 
     Raises
     ------
@@ -98,6 +113,8 @@ class GuardConfig:
     escape_steers: tuple[float, ...] = ESCAPE_STEERS
     lane_half_width_m: float = 2.5
     brake_unavoidable: bool = True
+    follow_horizon_s: float | None = None
+    follow_lateral_m: float = 2.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.brake_unavoidable, bool):
@@ -117,7 +134,16 @@ class GuardConfig:
                 raise ValueError(f"emergency_decel must be a number or None, got {value!r}")
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f"emergency_decel must be positive and finite, got {value!r}")
-        for name in ("horizon_s", "dt", "margin_m", "emergency_horizon_s", "lane_half_width_m"):
+        if self.follow_horizon_s is not None:
+            value = self.follow_horizon_s
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ValueError(f"follow_horizon_s must be a number or None, got {value!r}")
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"follow_horizon_s must be positive and finite, got {value!r}")
+            if self.dt > value:
+                raise ValueError(f"dt ({self.dt}) must not exceed follow_horizon_s ({value})")
+        names = ("horizon_s", "dt", "margin_m", "emergency_horizon_s", "lane_half_width_m")
+        for name in (*names, "follow_lateral_m"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 raise ValueError(f"{name} must be a number, got {value!r}")
@@ -307,7 +333,74 @@ def guard_control(
     lanes : (ndarray, ndarray), optional
         The observation's lane tokens and mask, for ``config.forecast == "lane"`` and for
         ``config.escape_steers`` (without them the guard never steers).
+
+    Returns
+    -------
+    (Control, str or None)
+        The control (the planner's when nothing is in the way) and the guard's reason.
     """
+    guarded, reason = _near_guard(
+        control, agents, agent_mask, speed, config, actuation, model, lanes
+    )
+    if reason is not None or control.brake or config.follow_horizon_s is None:
+        return guarded, reason
+    return _follow_guard(control, agents, agent_mask, speed, config, actuation, model, lanes)
+
+
+def leaders(agents: np.ndarray, agent_mask: np.ndarray, lateral_m: float) -> np.ndarray:
+    """Return the mask of the agents ahead in the ego's way (ego-frame tokens).
+
+    Ahead (``x > 0``), within ``lateral_m`` of the ego's heading line and heading within 45
+    degrees of the ego's own heading.
+    """
+    tokens = np.asarray(agents, dtype=float)
+    return (
+        np.asarray(agent_mask, dtype=bool)
+        & (tokens[:, _X] > 0)
+        & (np.abs(tokens[:, _Y]) <= lateral_m)
+        & (tokens[:, _COS] >= math.cos(math.pi / 4))
+    )
+
+
+def _follow_guard(
+    control: Control,
+    agents: np.ndarray,
+    agent_mask: np.ndarray,
+    speed: float,
+    config: GuardConfig,
+    actuation: ActuationMap,
+    model: KinematicBicycle,
+    lanes: tuple[np.ndarray, np.ndarray] | None,
+) -> tuple[Control, str | None]:
+    """Run the leaders' check of :func:`guard_control` over ``config.follow_horizon_s``."""
+    follow = dataclasses.replace(config, horizon_s=config.follow_horizon_s)
+    mask = leaders(agents, agent_mask, config.follow_lateral_m)
+    check = _collision_check(agents, mask, speed, follow, model, lanes)
+    if check is None:
+        return control, None
+    _, hit, agent = check(control, actuation)
+    if hit is None:
+        return control, None
+    stop = Control(1, 0.0, control.steer)
+    _, hit_stop, _ = check(stop, actuation)
+    if hit_stop is None or hit_stop > hit or (config.brake_unavoidable and hit_stop == hit):
+        return stop, (
+            f"guard: holding the control reaches leader {agent} in {hit * follow.dt:.1f} s; braking"
+        )
+    return control, None
+
+
+def _near_guard(
+    control: Control,
+    agents: np.ndarray,
+    agent_mask: np.ndarray,
+    speed: float,
+    config: GuardConfig,
+    actuation: ActuationMap,
+    model: KinematicBicycle,
+    lanes: tuple[np.ndarray, np.ndarray] | None = None,
+) -> tuple[Control, str | None]:
+    """:func:`guard_control` without the leaders' check: ``(control, reason or None)``."""
     check = _collision_check(agents, agent_mask, speed, config, model, lanes)
     if check is None:
         return control, None

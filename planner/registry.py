@@ -81,6 +81,15 @@ def _on_off(value: str) -> bool:
     return value == "on"
 
 
+def _seconds_or_off(value: str) -> float | None:
+    if value == "off":
+        return None
+    try:
+        return float(value)
+    except ValueError:
+        raise ValueError("must be a number of seconds or off") from None
+
+
 def _checkpoint_dir(value: str) -> str:
     if not value:
         raise ValueError("empty checkpoint directory")
@@ -219,6 +228,11 @@ VARIANT_KEYS: dict[str, VariantKey] = {
         float,
         _guard_field("horizon_s", "the horizon is the guard's, which is off"),
         "how long the guard holds the control against the agents [s]",
+    ),
+    "follow": VariantKey(
+        _seconds_or_off,
+        _guard_field("follow_horizon_s", "the leaders' check is the guard's, which is off"),
+        "how long the guard holds the control against the leaders in the ego's way [s], or off",
     ),
     "forecast": VariantKey(
         str,

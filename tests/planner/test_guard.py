@@ -18,6 +18,7 @@ from planner.guard import (
     first_collision,
     guard_control,
     hold_rollout,
+    leaders,
     on_lanes,
 )
 from planner.refinement import default_models
@@ -411,3 +412,54 @@ def test_the_guard_brakes_into_an_unavoidable_hit_ahead_and_not_behind():
 def test_brake_unavoidable_must_be_a_bool():
     with pytest.raises(ValueError, match="brake_unavoidable.*'yes'"):
         GuardConfig(brake_unavoidable="yes")
+
+
+def test_leaders_are_ahead_in_the_egos_way_and_driving_its_way():
+    rows = np.stack(
+        [
+            agent_row(15.0, 0.5),  # ahead in the lane
+            agent_row(-15.0, 0.0),  # behind
+            agent_row(15.0, 3.5),  # the next lane
+            agent_row(15.0, 0.0, yaw=math.pi),  # oncoming
+            agent_row(15.0, -1.9, yaw=0.5),  # ahead, turning slightly
+        ]
+    )
+    got = leaders(rows, np.ones(5, bool), 2.0)
+    assert got.tolist() == [True, False, False, False, True]
+    assert not leaders(rows, np.zeros(5, bool), 2.0).any()
+
+
+def test_the_leaders_check_brakes_earlier_for_a_slower_car_ahead_only():
+    cruise = Control(0, 0.3, 0.0)
+    near = GuardConfig()
+    follow = dataclasses.replace(near, follow_horizon_s=2.0)
+    # 25 m/s, 14 m behind a car at 20 m/s: the bumpers (8.6 m apart with the margins) meet
+    # after about 1.9 s of holding; a brake from now never meets it
+    ahead = agent_row(14.0, 0.0, vx=20.0)[None]
+    steps = follow.follow_horizon_s / follow.dt
+    long = dataclasses.replace(near, horizon_s=2.0)
+    assert 1.0 / near.dt < first_hit_step(cruise, ahead, 25.0, long) <= steps
+    assert first_hit_step(Control(1, 0.0, 0.0), ahead, 25.0, long) is None
+    assert guard_control(cruise, ahead, np.array([True]), 25.0, near, ACTUATION, BICYCLE) == (
+        cruise,
+        None,
+    )
+    control, reason = guard_control(
+        cruise, ahead, np.array([True]), 25.0, follow, ACTUATION, BICYCLE
+    )
+    assert control == Control(1, 0.0, 0.0) and "leader 0" in reason
+    # the same car in the next lane, reached only by holding a lane-change steer for 2 s, is
+    # not a leader: the held steer is no forecast of a lane change that long
+    change = Control(0, 0.3, 0.1)
+    beside = agent_row(14.0, 3.5, vx=20.0)[None]
+    assert first_hit_step(change, beside, 25.0, long) is not None
+    assert guard_control(change, beside, np.array([True]), 25.0, follow, ACTUATION, BICYCLE) == (
+        change,
+        None,
+    )
+
+
+@pytest.mark.parametrize("bad", [0.0, -1.0, float("inf"), "2", True, 0.05])
+def test_bad_follow_horizon_is_named(bad):
+    with pytest.raises(ValueError, match="follow_horizon_s"):
+        GuardConfig(follow_horizon_s=bad)

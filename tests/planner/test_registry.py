@@ -42,6 +42,10 @@ def test_variant_settings_reach_the_planner():
     assert policy.config.guard.brake_unavoidable
     assert make_policy("hydranext@guard_horizon=2").config.guard.horizon_s == 2.0
     assert not make_policy("hydranext@unavoidable=off").config.guard.brake_unavoidable
+    assert make_policy("hydranext@follow=2").config.guard.follow_horizon_s == 2.0
+    assert make_policy("hydranext@follow=off").config.guard.follow_horizon_s is None
+    with pytest.raises(ValueError, match="follow.*'soon'"):
+        make_policy("hydranext@follow=soon")
     with pytest.raises(ValueError, match="guard"):
         make_policy("hydranext@guard=off,unavoidable=on")
     with pytest.raises(ValueError, match="guard"):
