@@ -92,7 +92,8 @@ class GuardConfig:
         hits later (the guard then released the brake just before an unavoidable impact).
     follow_horizon_s : float or None
         How long the control is held against the leaders alone, when the check of
-        ``horizon_s`` leaves it unchanged [s]; ``None``: no such check.
+        ``horizon_s`` leaves it unchanged [s] (3 s: chosen on the validation seeds of the
+        dense highway, where it took 60 % success to 90 %); ``None``: no such check.
     follow_lateral_m : float
         How far from the ego's heading line (ego frame, ``|y|``) an agent ahead may be to count
         as a leader [m]; a leader also heads within 45 degrees of the ego.
@@ -113,7 +114,7 @@ class GuardConfig:
     escape_steers: tuple[float, ...] = ESCAPE_STEERS
     lane_half_width_m: float = 2.5
     brake_unavoidable: bool = True
-    follow_horizon_s: float | None = None
+    follow_horizon_s: float | None = 3.0
     follow_lateral_m: float = 2.0
 
     def __post_init__(self) -> None:

@@ -431,7 +431,7 @@ def test_leaders_are_ahead_in_the_egos_way_and_driving_its_way():
 
 def test_the_leaders_check_brakes_earlier_for_a_slower_car_ahead_only():
     cruise = Control(0, 0.3, 0.0)
-    near = GuardConfig()
+    near = GuardConfig(follow_horizon_s=None)
     follow = dataclasses.replace(near, follow_horizon_s=2.0)
     # 25 m/s, 14 m behind a car at 20 m/s: the bumpers (8.6 m apart with the margins) meet
     # after about 1.9 s of holding; a brake from now never meets it
