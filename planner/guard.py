@@ -27,6 +27,11 @@ brake hits it later, or not at all (or as soon, with ``brake_unavoidable``). Onl
 held for long, the control's steer is a poor forecast of the ego's own lane change, and the cars
 of a target lane along that arc would make it brake behind a slow car it is overtaking.
 
+The tokens carry no acceleration: with ``GuardConfig.agent_braking`` the caller passes each
+agent's change of speed since the previous observation
+(:func:`planner.token_forecast.observed_accelerations`), and an agent that slowed is forecast to
+brake on at that rate, to a stop, in every check here (the emergency brake's too).
+
 The emergency brake (:func:`emergency_brake`) decides how hard a brake is: the actuation map's
 ``brake = 1`` decelerates at 4 m/s^2, inside the comfort bound the learned decoders were trained
 with, while the vehicle (and highway-env's ``ContinuousAction``) can decelerate at 5 m/s^2. When
@@ -97,6 +102,11 @@ class GuardConfig:
     follow_lateral_m : float
         How far from the ego's heading line (ego frame, ``|y|``) an agent ahead may be to count
         as a leader [m]; a leader also heads within 45 degrees of the ego.
+    agent_braking : bool
+        Forecast an agent that slowed since the previous observation as braking on at that
+        rate, to a stop (the caller passes the accelerations of
+        :func:`planner.token_forecast.observed_accelerations`; one that sped up keeps its
+        speed). Off: every agent keeps its observed speed.
 
     Raises
     ------
@@ -116,8 +126,11 @@ class GuardConfig:
     brake_unavoidable: bool = True
     follow_horizon_s: float | None = 3.0
     follow_lateral_m: float = 2.0
+    agent_braking: bool = False
 
     def __post_init__(self) -> None:
+        if not isinstance(self.agent_braking, bool):
+            raise ValueError(f"agent_braking must be a bool, got {self.agent_braking!r}")
         if not isinstance(self.brake_unavoidable, bool):
             raise ValueError(f"brake_unavoidable must be a bool, got {self.brake_unavoidable!r}")
         if self.forecast not in FORECASTS:
@@ -317,6 +330,7 @@ def guard_control(
     actuation: ActuationMap,
     model: KinematicBicycle,
     lanes: tuple[np.ndarray, np.ndarray] | None = None,
+    accelerations: np.ndarray | None = None,
 ) -> tuple[Control, str | None]:
     """Return the control to apply and, when the guard brakes or steers, why.
 
@@ -334,18 +348,20 @@ def guard_control(
     lanes : (ndarray, ndarray), optional
         The observation's lane tokens and mask, for ``config.forecast == "lane"`` and for
         ``config.escape_steers`` (without them the guard never steers).
+    accelerations : ndarray, shape (K,), optional
+        The agents' observed accelerations along their heading [m/s^2], for
+        ``config.agent_braking``.
 
     Returns
     -------
     (Control, str or None)
         The control (the planner's when nothing is in the way) and the guard's reason.
     """
-    guarded, reason = _near_guard(
-        control, agents, agent_mask, speed, config, actuation, model, lanes
-    )
+    scene = (agents, agent_mask, speed, config, actuation, model, lanes, accelerations)
+    guarded, reason = _near_guard(control, *scene)
     if reason is not None or control.brake or config.follow_horizon_s is None:
         return guarded, reason
-    return _follow_guard(control, agents, agent_mask, speed, config, actuation, model, lanes)
+    return _follow_guard(control, *scene)
 
 
 def leaders(agents: np.ndarray, agent_mask: np.ndarray, lateral_m: float) -> np.ndarray:
@@ -372,11 +388,12 @@ def _follow_guard(
     actuation: ActuationMap,
     model: KinematicBicycle,
     lanes: tuple[np.ndarray, np.ndarray] | None,
+    accelerations: np.ndarray | None,
 ) -> tuple[Control, str | None]:
     """Run the leaders' check of :func:`guard_control` over ``config.follow_horizon_s``."""
     follow = dataclasses.replace(config, horizon_s=config.follow_horizon_s)
     mask = leaders(agents, agent_mask, config.follow_lateral_m)
-    check = _collision_check(agents, mask, speed, follow, model, lanes)
+    check = _collision_check(agents, mask, speed, follow, model, lanes, accelerations)
     if check is None:
         return control, None
     _, hit, agent = check(control, actuation)
@@ -399,10 +416,11 @@ def _near_guard(
     config: GuardConfig,
     actuation: ActuationMap,
     model: KinematicBicycle,
-    lanes: tuple[np.ndarray, np.ndarray] | None = None,
+    lanes: tuple[np.ndarray, np.ndarray] | None,
+    accelerations: np.ndarray | None,
 ) -> tuple[Control, str | None]:
     """:func:`guard_control` without the leaders' check: ``(control, reason or None)``."""
-    check = _collision_check(agents, agent_mask, speed, config, model, lanes)
+    check = _collision_check(agents, agent_mask, speed, config, model, lanes, accelerations)
     if check is None:
         return control, None
     _, hit, agent = check(control, actuation)
@@ -473,6 +491,7 @@ def _escaped_hit(
     config: GuardConfig,
     model: KinematicBicycle,
     lanes: tuple[np.ndarray, np.ndarray] | None = None,
+    accelerations: np.ndarray | None = None,
 ) -> tuple[int, int] | None:
     """Return ``(step, agent)`` of the hit of holding ``held`` when ``alternative`` avoids it.
 
@@ -480,7 +499,7 @@ def _escaped_hit(
     ``config.forecast`` moves them; ``None`` when ``held`` hits nobody, or ``alternative``
     hits someone as soon or sooner.
     """
-    check = _collision_check(agents, agent_mask, speed, config, model, lanes)
+    check = _collision_check(agents, agent_mask, speed, config, model, lanes, accelerations)
     if check is None:
         return None
     _, hit, agent = check(held, held_map)
@@ -499,22 +518,30 @@ def _collision_check(
     config: GuardConfig,
     model: KinematicBicycle,
     lanes: tuple[np.ndarray, np.ndarray] | None,
+    accelerations: np.ndarray | None = None,
 ):
     """Return ``check(control, actuation) -> (states, step, agent)``, or ``None``.
 
     ``check`` holds the control for ``config.steps`` (:func:`hold_rollout`) and returns the
     rollout with its first collision (:func:`first_collision`) against the agents the ego can
-    reach, moved as ``config.forecast`` says (forecast once, shared by every call). ``None``
-    when no agent is within reach.
+    reach, moved as ``config.forecast`` says (forecast once, shared by every call), braking
+    agents braking on with ``config.agent_braking``. ``None`` when no agent is within reach.
     """
     mask = reachable(agents, agent_mask, speed, model.params, config)
     if not mask.any():
         return None
+    braking = None
+    if config.agent_braking and accelerations is not None:
+        braking = np.minimum(np.asarray(accelerations, dtype=float), 0.0)
+        if braking.shape != mask.shape or not np.isfinite(braking).all():
+            raise ValueError(f"accelerations must be {mask.shape} finite values, got {braking!r}")
     paths = None
     if config.forecast == "lane":
         if lanes is None:
             raise ValueError("the lane-following forecast needs the observation's lanes")
-        paths = lane_following(agents, mask, *lanes, config.steps, config.dt)
+        paths = lane_following(agents, mask, *lanes, config.steps, config.dt, accelerations=braking)
+    elif braking is not None:
+        paths = constant_velocity(agents, config.steps, config.dt, braking)
 
     def check(control: Control, actuation: ActuationMap):
         states = hold_rollout(control, speed, config.steps, actuation, model, config.dt)
@@ -532,6 +559,7 @@ def emergency_brake(
     actuation: ActuationMap,
     model: KinematicBicycle,
     lanes: tuple[np.ndarray, np.ndarray] | None = None,
+    accelerations: np.ndarray | None = None,
 ) -> str | None:
     """Return why a braking step must brake at ``config.emergency_decel``, or ``None``.
 
@@ -554,6 +582,8 @@ def emergency_brake(
         The actuation map and bicycle the refinement rolls through.
     lanes : (ndarray, ndarray), optional
         The observation's lane tokens and mask, for ``config.forecast == "lane"``.
+    accelerations : ndarray, shape (K,), optional
+        The agents' observed accelerations, for ``config.agent_braking``.
     """
     if not control.brake or config.emergency_decel is None:
         return None
@@ -563,7 +593,7 @@ def emergency_brake(
     brake = Control(1, 0.0, control.steer)
     hard = dataclasses.replace(actuation, brake_decel=config.emergency_decel)
     found = _escaped_hit(
-        brake, brake, actuation, hard, agents, agent_mask, speed, long, model, lanes
+        brake, brake, actuation, hard, agents, agent_mask, speed, long, model, lanes, accelerations
     )
     if found is None:
         return None

@@ -66,6 +66,7 @@ from planner.refinement import (
     refine,
     to_policy_rate,
 )
+from planner.token_forecast import observed_accelerations
 from sim.observation import Observation
 from sim.policy import EpisodeContext, PolicyOutput
 
@@ -459,6 +460,7 @@ class HydraNeXtPolicy(ProposalSampling, LearnedPolicy):
         self._tracker = None if config.tracker == "pid" else make_tracker(config.tracker)
         self._comfort = None if config.comfort is None else ComfortStage(config.comfort)
         self.last: StepRecord | None = None
+        self._previous_observation: Observation | None = None  # for the guard's agent_braking
 
     def reset(self, context: EpisodeContext) -> None:
         """Clear the PID windows (and the T tracker) and seed the sampler from the episode seed."""
@@ -470,6 +472,7 @@ class HydraNeXtPolicy(ProposalSampling, LearnedPolicy):
             self._comfort.reset()
         self._seed(context.seed)
         self.last = None
+        self._previous_observation = None
 
     # ------------------------------------------------------------------ branches
     @staticmethod
@@ -683,8 +686,14 @@ class HydraNeXtPolicy(ProposalSampling, LearnedPolicy):
         scene = (observation.agents, observation.agent_mask, speed, self.config.guard)
         lanes = (observation.lanes, observation.lane_mask)
         start = time.perf_counter()
+        previous, self._previous_observation = self._previous_observation, observation
+        accelerations = None
         try:
-            control, reason = guard_control(record.control, *scene, actuation, bicycle, lanes)
+            if self.config.guard.agent_braking and previous is not None:
+                accelerations = observed_accelerations(previous, observation)
+            control, reason = guard_control(
+                record.control, *scene, actuation, bicycle, lanes, accelerations
+            )
         except Exception as exc:  # noqa: BLE001 - the guard must never end an episode
             record.fallbacks.append(f"guard failed: {type(exc).__name__}: {exc}")
             return record
@@ -695,7 +704,9 @@ class HydraNeXtPolicy(ProposalSampling, LearnedPolicy):
             record.control = control
         start = time.perf_counter()
         try:
-            emergency = emergency_brake(record.control, *scene, actuation, bicycle, lanes)
+            emergency = emergency_brake(
+                record.control, *scene, actuation, bicycle, lanes, accelerations
+            )
         except Exception as exc:  # noqa: BLE001 - keep the ordinary brake on a failure
             record.fallbacks.append(f"emergency check failed: {type(exc).__name__}: {exc}")
             emergency = None

@@ -234,6 +234,11 @@ VARIANT_KEYS: dict[str, VariantKey] = {
         _guard_field("follow_horizon_s", "the leaders' check is the guard's, which is off"),
         "how long the guard holds the control against the leaders in the ego's way [s], or off",
     ),
+    "braking": VariantKey(
+        _on_off,
+        _guard_field("agent_braking", "the agents' braking is the guard's forecast, which is off"),
+        "the guard forecasts an agent that slowed since the last step as braking on: on or off",
+    ),
     "forecast": VariantKey(
         str,
         _guard_field("forecast", "the forecast is the guard's, which is off"),

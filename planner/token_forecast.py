@@ -11,6 +11,10 @@ forecasts over its short horizon:
   expert's privileged forecast (:mod:`planner.forecast`) from the observation's lane tokens:
   a car turning in a junction sweeps its turn, not the tangent of it, so a car that turns away
   from the ego's path no longer looks like a collision.
+
+Both take an agent's acceleration along its path where one is given (from two observations,
+:func:`observed_accelerations`; the tokens carry none): its speed then changes at that rate, and
+an agent that brakes stops rather than going backwards.
 """
 
 from __future__ import annotations
@@ -19,7 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim.observation import AGENT_FEATURES, LANE_FEATURES
+from dynamics.frames import ego_to_world
+from sim.observation import AGENT_FEATURES, LANE_FEATURES, Observation
 
 FORECASTS = ("cv", "lane")
 """Names of the forecasts."""
@@ -47,14 +52,84 @@ class AgentPaths:
     sin: np.ndarray
 
 
-def constant_velocity(agents: np.ndarray, steps: int, dt: float) -> AgentPaths:
-    """Return the straight-line forecast of agent tokens ``(K, F)`` over ``steps`` of ``dt``."""
+def travelled(speed: np.ndarray, accel: np.ndarray | None, t: np.ndarray) -> np.ndarray:
+    """Return the distance along the path at times ``t`` (T,) of agents ``(K,)``: shape (T, K).
+
+    Speed changes at ``accel`` (``None``: constant speed); a braking agent stops at zero speed.
+    """
+    speed = np.asarray(speed, dtype=float)
+    t = np.asarray(t, dtype=float)[:, None]
+    if accel is None:
+        return t * speed[None, :]
+    accel = np.asarray(accel, dtype=float)
+    slowing = accel * speed < 0
+    stop = np.where(slowing, -speed / np.where(slowing, accel, 1.0), np.inf)
+    t_moving = np.minimum(t, stop[None, :])
+    return speed[None, :] * t_moving + 0.5 * accel[None, :] * t_moving**2
+
+
+def constant_velocity(
+    agents: np.ndarray, steps: int, dt: float, accelerations: np.ndarray | None = None
+) -> AgentPaths:
+    """Return the straight-line forecast of agent tokens ``(K, F)`` over ``steps`` of ``dt``.
+
+    With ``accelerations`` (K,), along their heading [m/s^2], each speed changes at that rate
+    (:func:`travelled`); without, the observed velocity is kept.
+    """
     tokens = np.asarray(agents, dtype=float)
     t = dt * np.arange(1, steps + 1)
-    centers = tokens[None, :, [_X, _Y]] + t[:, None, None] * tokens[None, :, [_VX, _VY]]
+    if accelerations is None:
+        centers = tokens[None, :, [_X, _Y]] + t[:, None, None] * tokens[None, :, [_VX, _VY]]
+    else:
+        heading = tokens[:, [_COS, _SIN]]
+        speed = (tokens[:, [_VX, _VY]] * heading).sum(-1)
+        s = travelled(speed, accelerations, t)
+        centers = tokens[None, :, [_X, _Y]] + s[..., None] * heading[None]
     cos = np.broadcast_to(tokens[:, _COS], (steps, tokens.shape[0])).copy()
     sin = np.broadcast_to(tokens[:, _SIN], (steps, tokens.shape[0])).copy()
     return AgentPaths(centers, cos, sin)
+
+
+def observed_accelerations(
+    previous: Observation, current: Observation, match_distance: float = 1.0, limit: float = 10.0
+) -> np.ndarray | None:
+    """Return each current agent's acceleration along its heading since ``previous`` [m/s^2].
+
+    An agent is the same one in both when its id (``agent_ids``) is, and its position now lies
+    within ``match_distance`` of where its previous position and velocity put it (an id is an
+    index into the road's vehicle list, which shifts when a vehicle leaves). Its acceleration
+    is the change of its speed over the time between the observations, clipped to
+    ``[-limit, limit]``; 0 for an agent seen once.
+
+    Returns
+    -------
+    ndarray, shape (K,), or None
+        ``None`` when the observations are not in time order.
+    """
+    dt = float(current.time) - float(previous.time)
+    if not dt > 0:
+        return None
+    accel = np.zeros(len(current.agent_mask))
+    before = {
+        int(i): k
+        for k, i in enumerate(previous.agent_ids)
+        if previous.agent_mask[k] and int(i) >= 0
+    }
+    now_rows = [
+        k for k, i in enumerate(current.agent_ids) if current.agent_mask[k] and int(i) in before
+    ]
+    if not now_rows:
+        return accel
+    then_rows = [before[int(current.agent_ids[k])] for k in now_rows]
+    now = np.asarray(current.agents, dtype=float)[now_rows]
+    then = np.asarray(previous.agents, dtype=float)[then_rows]
+    pose_now = np.asarray(current.ego_state, dtype=float)[:3]
+    pose_then = np.asarray(previous.ego_state, dtype=float)[:3]
+    moved = ego_to_world(then[:, [_X, _Y]] + dt * then[:, [_VX, _VY]], pose_then)
+    same = np.hypot(*(ego_to_world(now[:, [_X, _Y]], pose_now) - moved).T) <= match_distance
+    change = (np.hypot(now[:, _VX], now[:, _VY]) - np.hypot(then[:, _VX], then[:, _VY])) / dt
+    accel[np.asarray(now_rows)[same]] = np.clip(change[same], -limit, limit)
+    return accel
 
 
 def lane_following(
@@ -67,6 +142,7 @@ def lane_following(
     match_distance: float = 2.5,
     match_heading: float = np.deg2rad(30.0),
     min_speed: float = 0.5,
+    accelerations: np.ndarray | None = None,
 ) -> AgentPaths:
     """Return the lane-following forecast (module docstring) of the observed agents.
 
@@ -88,19 +164,22 @@ def lane_following(
         Largest heading difference of that match [rad].
     min_speed : float
         Slower agents keep the straight-line forecast [m/s].
+    accelerations : ndarray, shape (K,), optional
+        Along each agent's path [m/s^2] (:func:`travelled`); constant speeds without.
 
     Returns
     -------
     AgentPaths
     """
     tokens = np.asarray(agents, dtype=float)
-    paths = constant_velocity(tokens, steps, dt)
+    paths = constant_velocity(tokens, steps, dt, accelerations)
     points = np.asarray(lanes, dtype=float)
     valid_points = np.asarray(lane_mask, dtype=bool)
     if not valid_points.any():
         return paths
     speed = np.hypot(tokens[:, _VX], tokens[:, _VY])
     t = dt * np.arange(1, steps + 1)
+    distance_along = travelled(speed, accelerations, t)  # (T, K)
     cos_match = np.cos(match_heading)
     for k in np.flatnonzero(np.asarray(agent_mask, dtype=bool) & (speed >= min_speed)):
         offset = points[..., [_LX, _LY]] - tokens[k, [_X, _Y]]
@@ -123,7 +202,7 @@ def lane_following(
         normal = np.array([-line[0, _LSIN], line[0, _LCOS]])
         lateral = float((tokens[k, [_X, _Y]] - xy[0]) @ normal)
         along = float((tokens[k, [_X, _Y]] - xy[0]) @ np.array([line[0, _LCOS], line[0, _LSIN]]))
-        s = along + speed[k] * t
+        s = along + distance_along[:, k]
         inside = s <= arc[-1]
         x = np.interp(s, arc, xy[:, 0])
         y = np.interp(s, arc, xy[:, 1])

@@ -340,6 +340,35 @@ def test_emergency_brake_decelerates_at_the_limit_and_is_recorded(
     assert recorded == ["emergency: test"] * len(result.trace.controls)
 
 
+def test_the_guard_gets_the_agents_accelerations_from_the_step_before(
+    checkpoint, short_episodes, monkeypatch
+):
+    """agent_braking: from the second step of each episode the guard gets accelerations."""
+    import planner.hydranext as hn
+
+    torch.set_num_threads(1)
+    seen = []
+    real = hn.guard_control
+
+    def recording(*args):
+        seen.append(args[-1])
+        return real(*args)
+
+    monkeypatch.setattr(hn, "guard_control", recording)
+    guard = GuardConfig(agent_braking=True)
+    policy = HydraNeXtPolicy(dataclasses.replace(PAPER, guard=guard), checkpoint)
+    for _ in range(2):  # reset forgets the last episode's observation
+        seen.clear()
+        result = run_episode(policy, SCENARIO, 100_000)
+        assert len(seen) == len(result.trace.controls) > 2
+        assert seen[0] is None
+        assert all(a is not None and a.ndim == 1 and np.isfinite(a).all() for a in seen[1:])
+    seen.clear()
+    plain = HydraNeXtPolicy(dataclasses.replace(PAPER, guard=GuardConfig()), checkpoint)
+    run_episode(plain, SCENARIO, 100_000)
+    assert seen and all(a is None for a in seen)
+
+
 def test_failing_guard_keeps_the_control_and_says_so(checkpoint, scene, monkeypatch):
     import planner.hydranext as hn
 

@@ -2,15 +2,31 @@
 
 from __future__ import annotations
 
+import gymnasium as gym
+import highway_env  # noqa: F401
 import numpy as np
 import pytest
 
 from dynamics import ActuationMap, Control, KinematicBicycle, VehicleParams
-from planner.guard import GuardConfig, guard_control
-from planner.token_forecast import constant_velocity, lane_following
-from sim.observation import AGENT_FEATURES, LANE_FEATURES
+from dynamics.frames import world_to_ego
+from planner.guard import GuardConfig, emergency_brake, guard_control
+from planner.refinement import default_models
+from planner.token_forecast import (
+    constant_velocity,
+    lane_following,
+    observed_accelerations,
+    travelled,
+)
+from sim.observation import (
+    AGENT_FEATURES,
+    LANE_FEATURES,
+    Observation,
+    ObservationBuilder,
+    ObservationConfig,
+)
 
 K, M, P = 4, 3, 20
+ACT, BIKE = default_models()
 
 
 def _agent(x, y, yaw, speed):
@@ -104,3 +120,137 @@ def test_the_lane_forecast_does_not_brake_for_a_car_turning_away():
         guard_control(control, agents, mask, 6.0, lane_guard, actuation, model)
     with pytest.raises(ValueError, match="forecast"):
         GuardConfig(forecast="bogus")
+
+
+def test_travelled_changes_speed_at_the_rate_and_stops_a_braking_agent():
+    t = np.array([0.5, 1.0, 2.0, 3.0])
+    got = travelled(np.array([6.0, 10.0, 4.0]), np.array([-6.0, 0.0, 2.0]), t)
+    # closed forms: braking from 6 m/s at 6 m/s^2 stops after 1 s and 3 m
+    np.testing.assert_allclose(got[:, 0], [2.25, 3.0, 3.0, 3.0], atol=1e-12)
+    np.testing.assert_allclose(got[:, 1], 10.0 * t, atol=1e-12)
+    np.testing.assert_allclose(got[:, 2], 4.0 * t + t**2, atol=1e-12)
+    np.testing.assert_allclose(travelled(np.array([6.0]), None, t)[:, 0], 6.0 * t)
+
+
+def test_a_braking_agent_is_forecast_to_stop_on_a_straight_line_and_on_its_lane():
+    agents, mask, lanes, lane_mask = _scene(
+        [_agent(0.0, 0.0, 0.0, 6.0)], [_arc_lane((0.0, 15.0), 15.0, -np.pi / 2, np.pi / 2)]
+    )
+    still = constant_velocity(agents, 30, 0.1)
+    zero = constant_velocity(agents, 30, 0.1, np.zeros(K))
+    np.testing.assert_allclose(zero.centers, still.centers, atol=1e-12)
+    braking = constant_velocity(agents, 30, 0.1, np.array([-6.0, 0, 0, 0]))
+    np.testing.assert_allclose(braking.centers[9:, 0, 0], 3.0, atol=1e-12)  # 3 m, then still
+    np.testing.assert_allclose(braking.centers[:, 0, 1], 0.0, atol=1e-12)
+    # along the lane: the same 3 m of arc, then it stands
+    lane_path = lane_following(
+        agents, mask, lanes, lane_mask, 30, 0.1, accelerations=np.array([-6.0, 0, 0, 0])
+    )
+    stops = lane_path.centers[9:, 0]
+    np.testing.assert_allclose(stops, np.broadcast_to(stops[0], stops.shape), atol=1e-9)
+    # it followed the curve for those 3 m of arc: on the circle, 3 / 15 rad round
+    arc_end = (15.0 * np.sin(0.2), 15.0 - 15.0 * np.cos(0.2))
+    np.testing.assert_allclose(lane_path.centers[-1, 0], arc_end, atol=0.05)
+
+
+def _observation(ego_state, tokens, ids, time):
+    agents = np.zeros((K, len(AGENT_FEATURES)))
+    mask = np.zeros(K, dtype=bool)
+    agent_ids = np.full(K, -1)
+    for k, (token, i) in enumerate(zip(tokens, ids, strict=True)):
+        agents[k], mask[k], agent_ids[k] = token, True, i
+    empty_lanes = np.zeros((M, P, len(LANE_FEATURES)))
+    return Observation(
+        np.asarray(ego_state, float), np.zeros(3), agents, mask, agent_ids, empty_lanes,
+        np.zeros((M, P), bool), np.zeros((1, 2)), time,
+    )  # fmt: skip
+
+
+def _ego_frame_token(world_xy, world_yaw, speed, pose):
+    rel = world_to_ego(np.asarray(world_xy, float), pose)
+    return _agent(rel[0], rel[1], world_yaw - pose[2], speed)
+
+
+def test_observed_accelerations_match_agents_by_id_and_position():
+    # the ego turns and moves between the two frames; agent 7 brakes from 20 to 19.4 m/s
+    pose_then, pose_now = np.array([0.0, 0.0, 0.3]), np.array([2.4, 0.7, 0.35])
+    yaw = 0.2
+    heading = np.array([np.cos(yaw), np.sin(yaw)])
+    start = np.array([30.0, 5.0])
+    then = [_ego_frame_token(start, yaw, 20.0, pose_then)]
+    now = [_ego_frame_token(start + 0.1 * 20.0 * heading, yaw, 19.4, pose_now)]
+    previous = _observation([*pose_then, 24.0], then, [7], 1.0)
+    current = _observation([*pose_now, 24.0], now, [7], 1.1)
+    accel = observed_accelerations(previous, current)
+    np.testing.assert_allclose(accel, [-6.0, 0, 0, 0], atol=1e-9)
+    # another id, or the same id on a car elsewhere (the list shifted): no acceleration
+    assert not observed_accelerations(
+        previous, _observation([*pose_now, 24.0], now, [8], 1.1)
+    ).any()
+    moved = [_ego_frame_token(start + np.array([0.0, 3.5]), yaw, 19.4, pose_now)]
+    assert not observed_accelerations(
+        previous, _observation([*pose_now, 24.0], moved, [7], 1.1)
+    ).any()
+    # clipped to the limit; frames out of order give none
+    hard = [_ego_frame_token(start + 2.0 * heading, yaw, 15.0, pose_now)]
+    clipped = observed_accelerations(previous, _observation([*pose_now, 24.0], hard, [7], 1.1))
+    np.testing.assert_allclose(clipped[0], -10.0)
+    assert observed_accelerations(current, previous) is None
+
+
+def test_observed_accelerations_equal_the_simulators_on_highway_v0():
+    env = gym.make(
+        "highway-v0",
+        config={
+            "vehicles_count": 30,
+            "action": {"type": "ContinuousAction"},
+            "simulation_frequency": 10,
+            "policy_frequency": 10,
+        },
+    )
+    env.reset(seed=3)
+    road, ego = env.unwrapped.road, env.unwrapped.vehicle
+    builder = ObservationBuilder(ObservationConfig(num_agents=16, agent_radius=150.0))
+    compared = changing = 0
+    previous = builder.build(road, ego, time=0.0)
+    for step in range(1, 15):
+        env.step(np.zeros(2))
+        current = builder.build(road, ego, time=0.1 * step)
+        accel = observed_accelerations(previous, current, limit=1e9)
+        others = [v for v in road.vehicles if v is not ego]
+        seen = set(previous.agent_ids[previous.agent_mask].tolist())
+        for k in np.flatnonzero(current.agent_mask):
+            if int(current.agent_ids[k]) in seen:
+                # the simulator's own: the acceleration its last step applied to that car
+                applied = others[current.agent_ids[k]].action["acceleration"]
+                assert accel[k] == pytest.approx(applied, abs=1e-6)
+                compared += 1
+                changing += abs(applied) > 0.1
+        previous = current
+    env.close()
+    assert compared > 90
+    assert changing > 20  # cars that do change speed were matched, not only steady ones
+
+
+def test_the_guard_brakes_earlier_for_a_leader_seen_braking():
+    # a leader 12 m ahead at the ego's 25 m/s, braking at 6 m/s^2 (seen over two frames)
+    cfg = GuardConfig(agent_braking=True, emergency_horizon_s=3.0)
+    agents, mask, _, _ = _scene([_agent(12.0, 0.0, 0.0, 25.0)], [])
+    accelerations = np.array([-6.0, 0, 0, 0])
+    cruise = Control(0, 0.3, 0.0)
+    unseen = guard_control(cruise, agents, mask, 25.0, cfg, ACT, BIKE)
+    assert unseen == (cruise, None)  # at a constant speed nothing closes
+    control, reason = guard_control(cruise, agents, mask, 25.0, cfg, ACT, BIKE, None, accelerations)
+    assert control.brake and "leader 0" in reason
+    # and the emergency brake compares the brakes against the braking leader
+    assert emergency_brake(Control(1, 0, 0), agents, mask, 25.0, cfg, ACT, BIKE) is None
+    why = emergency_brake(Control(1, 0, 0), agents, mask, 25.0, cfg, ACT, BIKE, None, accelerations)
+    assert why is not None and "5 m/s^2" in why
+    # off, the accelerations are ignored
+    off = GuardConfig()
+    assert guard_control(cruise, agents, mask, 25.0, off, ACT, BIKE, None, accelerations) == (
+        cruise,
+        None,
+    )
+    with pytest.raises(ValueError, match="accelerations"):
+        guard_control(cruise, agents, mask, 25.0, cfg, ACT, BIKE, None, np.array([np.nan] * K))
