@@ -106,7 +106,8 @@ class GuardConfig:
         Forecast an agent that slowed since the previous observation as braking on at that
         rate, to a stop (the caller passes the accelerations of
         :func:`planner.token_forecast.observed_accelerations`; one that sped up keeps its
-        speed). Off: every agent keeps its observed speed.
+        speed; chosen on the validation seeds: the dense highway 90 -> 95 %, the suite 91.7 ->
+        95.0 %). Off: every agent keeps its observed speed.
 
     Raises
     ------
@@ -126,7 +127,7 @@ class GuardConfig:
     brake_unavoidable: bool = True
     follow_horizon_s: float | None = 3.0
     follow_lateral_m: float = 2.0
-    agent_braking: bool = False
+    agent_braking: bool = True
 
     def __post_init__(self) -> None:
         if not isinstance(self.agent_braking, bool):

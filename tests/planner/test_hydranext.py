@@ -364,7 +364,8 @@ def test_the_guard_gets_the_agents_accelerations_from_the_step_before(
         assert seen[0] is None
         assert all(a is not None and a.ndim == 1 and np.isfinite(a).all() for a in seen[1:])
     seen.clear()
-    plain = HydraNeXtPolicy(dataclasses.replace(PAPER, guard=GuardConfig()), checkpoint)
+    off = GuardConfig(agent_braking=False)
+    plain = HydraNeXtPolicy(dataclasses.replace(PAPER, guard=off), checkpoint)
     run_episode(plain, SCENARIO, 100_000)
     assert seen and all(a is None for a in seen)
 

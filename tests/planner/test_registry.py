@@ -44,8 +44,8 @@ def test_variant_settings_reach_the_planner():
     assert not make_policy("hydranext@unavoidable=off").config.guard.brake_unavoidable
     assert make_policy("hydranext@follow=2").config.guard.follow_horizon_s == 2.0
     assert make_policy("hydranext@follow=off").config.guard.follow_horizon_s is None
-    assert make_policy("hydranext@braking=on").config.guard.agent_braking
-    assert not policy.config.guard.agent_braking
+    assert not make_policy("hydranext@braking=off").config.guard.agent_braking
+    assert policy.config.guard.agent_braking
     with pytest.raises(ValueError, match="follow.*'soon'"):
         make_policy("hydranext@follow=soon")
     with pytest.raises(ValueError, match="guard"):

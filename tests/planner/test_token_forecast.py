@@ -247,7 +247,7 @@ def test_the_guard_brakes_earlier_for_a_leader_seen_braking():
     why = emergency_brake(Control(1, 0, 0), agents, mask, 25.0, cfg, ACT, BIKE, None, accelerations)
     assert why is not None and "5 m/s^2" in why
     # off, the accelerations are ignored
-    off = GuardConfig()
+    off = GuardConfig(agent_braking=False)
     assert guard_control(cruise, agents, mask, 25.0, off, ACT, BIKE, None, accelerations) == (
         cruise,
         None,
