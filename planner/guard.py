@@ -358,11 +358,14 @@ def guard_control(
     (Control, str or None)
         The control (the planner's when nothing is in the way) and the guard's reason.
     """
-    scene = (agents, agent_mask, speed, config, actuation, model, lanes, accelerations)
-    guarded, reason = _near_guard(control, *scene)
+    near = _collision_check(agents, agent_mask, speed, config, model, lanes, accelerations)
+    guarded, reason = _near_guard(control, near, agents, config, actuation, lanes)
     if reason is not None or control.brake or config.follow_horizon_s is None:
         return guarded, reason
-    return _follow_guard(control, *scene)
+    follow = dataclasses.replace(config, horizon_s=config.follow_horizon_s)
+    mask = leaders(agents, agent_mask, config.follow_lateral_m)
+    check = _collision_check(agents, mask, speed, follow, model, lanes, accelerations)
+    return _follow_guard(control, check, follow, actuation)
 
 
 def leaders(agents: np.ndarray, agent_mask: np.ndarray, lateral_m: float) -> np.ndarray:
@@ -381,20 +384,9 @@ def leaders(agents: np.ndarray, agent_mask: np.ndarray, lateral_m: float) -> np.
 
 
 def _follow_guard(
-    control: Control,
-    agents: np.ndarray,
-    agent_mask: np.ndarray,
-    speed: float,
-    config: GuardConfig,
-    actuation: ActuationMap,
-    model: KinematicBicycle,
-    lanes: tuple[np.ndarray, np.ndarray] | None,
-    accelerations: np.ndarray | None,
+    control: Control, check, follow: GuardConfig, actuation: ActuationMap
 ) -> tuple[Control, str | None]:
-    """Run the leaders' check of :func:`guard_control` over ``config.follow_horizon_s``."""
-    follow = dataclasses.replace(config, horizon_s=config.follow_horizon_s)
-    mask = leaders(agents, agent_mask, config.follow_lateral_m)
-    check = _collision_check(agents, mask, speed, follow, model, lanes, accelerations)
+    """Apply the leaders' rule of :func:`guard_control` with their ``check`` over ``follow``."""
     if check is None:
         return control, None
     _, hit, agent = check(control, actuation)
@@ -402,7 +394,7 @@ def _follow_guard(
         return control, None
     stop = Control(1, 0.0, control.steer)
     _, hit_stop, _ = check(stop, actuation)
-    if hit_stop is None or hit_stop > hit or (config.brake_unavoidable and hit_stop == hit):
+    if hit_stop is None or hit_stop > hit or (follow.brake_unavoidable and hit_stop == hit):
         return stop, (
             f"guard: holding the control reaches leader {agent} in {hit * follow.dt:.1f} s; braking"
         )
@@ -411,17 +403,13 @@ def _follow_guard(
 
 def _near_guard(
     control: Control,
+    check,
     agents: np.ndarray,
-    agent_mask: np.ndarray,
-    speed: float,
     config: GuardConfig,
     actuation: ActuationMap,
-    model: KinematicBicycle,
     lanes: tuple[np.ndarray, np.ndarray] | None,
-    accelerations: np.ndarray | None,
 ) -> tuple[Control, str | None]:
-    """:func:`guard_control` without the leaders' check: ``(control, reason or None)``."""
-    check = _collision_check(agents, agent_mask, speed, config, model, lanes, accelerations)
+    """Apply :func:`guard_control`'s rules over ``config.horizon_s`` (``check``: every agent)."""
     if check is None:
         return control, None
     _, hit, agent = check(control, actuation)
