@@ -27,6 +27,15 @@ brake hits it later, or not at all (or as soon, with ``brake_unavoidable``). Onl
 held for long, the control's steer is a poor forecast of the ego's own lane change, and the cars
 of a target lane along that arc would make it brake behind a slow car it is overtaking.
 
+At a junction the leaders are not the agents in the way: a car on the priority road crosses the
+ego's path, and a one-second check sees it only when the ego is already in front of it (the car
+then brakes hard for the ego: a failure to give way). With ``GuardConfig.crossing_horizon_s`` an
+unchanged control is also held for that horizon against the crossing agents alone (moving, and
+heading more than 45 degrees away from the ego: crossing, circulating in a ring ahead of its
+entry, or oncoming), each forecast along its observed lane with its box lengthened forward by
+``crossing_gap_s`` of its own travel, and the guard brakes when the control reaches one of them
+and the brake reaches none: it stops short of a crossing car's way, but never stops in it.
+
 The tokens carry no acceleration: with ``GuardConfig.agent_braking`` the caller passes each
 agent's change of speed since the previous observation
 (:func:`planner.token_forecast.observed_accelerations`), and an agent that slowed is forecast to
@@ -108,6 +117,17 @@ class GuardConfig:
         :func:`planner.token_forecast.observed_accelerations`; one that sped up keeps its
         speed; chosen on the validation seeds: the dense highway 90 -> 95 %, the suite 91.7 ->
         95.0 %). Off: every agent keeps its observed speed.
+    crossing_horizon_s : float or None
+        How long the control is held against the crossing agents alone (moving, heading more
+        than 45 degrees away from the ego's heading: crossing, entering a ring ahead of it, or
+        oncoming), when the checks above leave it unchanged [s]; ``None``: no such check.
+    crossing_gap_s : float
+        The time gap the crossing check keeps in front of each crossing agent: its box is
+        lengthened forward by its speed times this [s], so the ego may not pass through where
+        the agent will be within that time (a post-encroachment time).
+    crossing_forecast : {"cv", "lane"}
+        How the crossing agents move in that check (:mod:`planner.token_forecast`); ``"cv"``
+        where the caller passes no lanes.
 
     Raises
     ------
@@ -128,14 +148,18 @@ class GuardConfig:
     follow_horizon_s: float | None = 3.0
     follow_lateral_m: float = 2.0
     agent_braking: bool = True
+    crossing_horizon_s: float | None = None
+    crossing_gap_s: float = 1.0
+    crossing_forecast: str = "lane"
 
     def __post_init__(self) -> None:
         if not isinstance(self.agent_braking, bool):
             raise ValueError(f"agent_braking must be a bool, got {self.agent_braking!r}")
         if not isinstance(self.brake_unavoidable, bool):
             raise ValueError(f"brake_unavoidable must be a bool, got {self.brake_unavoidable!r}")
-        if self.forecast not in FORECASTS:
-            raise ValueError(f"forecast must be one of {FORECASTS}, got {self.forecast!r}")
+        for name in ("forecast", "crossing_forecast"):
+            if getattr(self, name) not in FORECASTS:
+                raise ValueError(f"{name} must be one of {FORECASTS}, got {getattr(self, name)!r}")
         steers = tuple(self.escape_steers)
         for value in steers:
             if isinstance(value, bool) or not isinstance(value, (int, float)):
@@ -149,14 +173,21 @@ class GuardConfig:
                 raise ValueError(f"emergency_decel must be a number or None, got {value!r}")
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f"emergency_decel must be positive and finite, got {value!r}")
-        if self.follow_horizon_s is not None:
-            value = self.follow_horizon_s
+        for name in ("follow_horizon_s", "crossing_horizon_s"):
+            value = getattr(self, name)
+            if value is None:
+                continue
             if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ValueError(f"follow_horizon_s must be a number or None, got {value!r}")
+                raise ValueError(f"{name} must be a number or None, got {value!r}")
             if not (np.isfinite(value) and value > 0):
-                raise ValueError(f"follow_horizon_s must be positive and finite, got {value!r}")
+                raise ValueError(f"{name} must be positive and finite, got {value!r}")
             if self.dt > value:
-                raise ValueError(f"dt ({self.dt}) must not exceed follow_horizon_s ({value})")
+                raise ValueError(f"dt ({self.dt}) must not exceed {name} ({value})")
+        value = self.crossing_gap_s
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"crossing_gap_s must be a number, got {value!r}")
+        if not (np.isfinite(value) and value >= 0):
+            raise ValueError(f"crossing_gap_s must be finite and non-negative, got {value!r}")
         names = ("horizon_s", "dt", "margin_m", "emergency_horizon_s", "lane_half_width_m")
         for name in (*names, "follow_lateral_m"):
             value = getattr(self, name)
@@ -360,12 +391,26 @@ def guard_control(
     """
     near = _collision_check(agents, agent_mask, speed, config, model, lanes, accelerations)
     guarded, reason = _near_guard(control, near, agents, config, actuation, lanes)
-    if reason is not None or control.brake or config.follow_horizon_s is None:
+    if reason is not None or control.brake:
         return guarded, reason
-    follow = dataclasses.replace(config, horizon_s=config.follow_horizon_s)
-    mask = leaders(agents, agent_mask, config.follow_lateral_m)
-    check = _collision_check(agents, mask, speed, follow, model, lanes, accelerations)
-    return _follow_guard(control, check, follow, actuation)
+    if config.follow_horizon_s is not None:
+        follow = dataclasses.replace(config, horizon_s=config.follow_horizon_s)
+        mask = leaders(agents, agent_mask, config.follow_lateral_m)
+        check = _collision_check(agents, mask, speed, follow, model, lanes, accelerations)
+        guarded, reason = _follow_guard(control, check, follow, actuation)
+        if reason is not None:
+            return guarded, reason
+    if config.crossing_horizon_s is not None:
+        forecast = config.crossing_forecast if lanes is not None else "cv"
+        crossing = dataclasses.replace(
+            config, horizon_s=config.crossing_horizon_s, forecast=forecast
+        )
+        mask = crossers(agents, agent_mask)
+        check = _collision_check(
+            agents, mask, speed, crossing, model, lanes, accelerations, config.crossing_gap_s
+        )
+        return _crossing_guard(control, check, crossing, actuation)
+    return control, None
 
 
 def leaders(agents: np.ndarray, agent_mask: np.ndarray, lateral_m: float) -> np.ndarray:
@@ -380,6 +425,43 @@ def leaders(agents: np.ndarray, agent_mask: np.ndarray, lateral_m: float) -> np.
         & (tokens[:, _X] > 0)
         & (np.abs(tokens[:, _Y]) <= lateral_m)
         & (tokens[:, _COS] >= math.cos(math.pi / 4))
+    )
+
+
+def crossers(agents: np.ndarray, agent_mask: np.ndarray, min_speed: float = 0.5) -> np.ndarray:
+    """Return the mask of the moving agents whose heading crosses the ego's (ego-frame tokens).
+
+    Moving at ``min_speed`` [m/s] or faster, heading more than 45 degrees away from the ego's
+    heading (crossing traffic, a ring's traffic at an entry, oncoming traffic).
+    """
+    tokens = np.asarray(agents, dtype=float)
+    return (
+        np.asarray(agent_mask, dtype=bool)
+        & (np.hypot(tokens[:, _VX], tokens[:, _VY]) >= min_speed)
+        & (tokens[:, _COS] < math.cos(math.pi / 4))
+    )
+
+
+def _crossing_guard(
+    control: Control, check, crossing: GuardConfig, actuation: ActuationMap
+) -> tuple[Control, str | None]:
+    """Apply the crossing rule of :func:`guard_control`: brake only where braking stays clear.
+
+    A brake that still reaches the crossing agent's gap (the ego is in its way already) is
+    no better than going on: then the control is kept.
+    """
+    if check is None:
+        return control, None
+    _, hit, agent = check(control, actuation)
+    if hit is None:
+        return control, None
+    stop = Control(1, 0.0, control.steer)
+    _, hit_stop, _ = check(stop, actuation)
+    if hit_stop is not None:
+        return control, None
+    return stop, (
+        f"guard: holding the control takes crossing agent {agent}'s way in "
+        f"{hit * crossing.dt:.1f} s; braking"
     )
 
 
@@ -508,14 +590,22 @@ def _collision_check(
     model: KinematicBicycle,
     lanes: tuple[np.ndarray, np.ndarray] | None,
     accelerations: np.ndarray | None = None,
+    gap_s: float = 0.0,
 ):
     """Return ``check(control, actuation) -> (states, step, agent)``, or ``None``.
 
     ``check`` holds the control for ``config.steps`` (:func:`hold_rollout`) and returns the
     rollout with its first collision (:func:`first_collision`) against the agents the ego can
     reach, moved as ``config.forecast`` says (forecast once, shared by every call), braking
-    agents braking on with ``config.agent_braking``. ``None`` when no agent is within reach.
+    agents braking on with ``config.agent_braking``. With ``gap_s`` each agent's box reaches
+    forward by its observed speed times ``gap_s``. ``None`` when no
+    agent is within reach.
     """
+    reach = None
+    if gap_s > 0:
+        agents = np.asarray(agents, dtype=float).copy()
+        reach = gap_s * np.hypot(agents[:, _VX], agents[:, _VY])
+        agents[:, _LEN] += reach
     mask = reachable(agents, agent_mask, speed, model.params, config)
     if not mask.any():
         return None
@@ -529,8 +619,16 @@ def _collision_check(
         if lanes is None:
             raise ValueError("the lane-following forecast needs the observation's lanes")
         paths = lane_following(agents, mask, *lanes, config.steps, config.dt, accelerations=braking)
-    elif braking is not None:
+    elif braking is not None or gap_s > 0:
         paths = constant_velocity(agents, config.steps, config.dt, braking)
+    if reach is not None:
+        # the lengthened box reaches forward only: its centre moves ahead by half the gap
+        shift = 0.5 * reach[None, :]
+        paths = AgentPaths(
+            paths.centers + shift[..., None] * np.stack([paths.cos, paths.sin], axis=-1),
+            paths.cos,
+            paths.sin,
+        )
 
     def check(control: Control, actuation: ActuationMap):
         states = hold_rollout(control, speed, config.steps, actuation, model, config.dt)

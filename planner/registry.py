@@ -239,6 +239,16 @@ VARIANT_KEYS: dict[str, VariantKey] = {
         _guard_field("agent_braking", "the agents' braking is the guard's forecast, which is off"),
         "the guard forecasts an agent that slowed since the last step as braking on: on or off",
     ),
+    "crossing": VariantKey(
+        _seconds_or_off,
+        _guard_field("crossing_horizon_s", "the crossing check is the guard's, which is off"),
+        "how long the guard holds the control against crossing and oncoming agents [s], or off",
+    ),
+    "crossing_gap": VariantKey(
+        float,
+        _guard_field("crossing_gap_s", "the crossing check is the guard's, which is off"),
+        "the time gap the crossing check keeps in front of each crossing agent [s]",
+    ),
     "forecast": VariantKey(
         str,
         _guard_field("forecast", "the forecast is the guard's, which is off"),

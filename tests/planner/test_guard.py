@@ -13,6 +13,7 @@ from dynamics.geometry import boxes_overlap
 from planner.guard import (
     ESCAPE_STEERS,
     GuardConfig,
+    crossers,
     emergency_accel,
     emergency_brake,
     first_collision,
@@ -463,3 +464,84 @@ def test_the_leaders_check_brakes_earlier_for_a_slower_car_ahead_only():
 def test_bad_follow_horizon_is_named(bad):
     with pytest.raises(ValueError, match="follow_horizon_s"):
         GuardConfig(follow_horizon_s=bad)
+
+
+def test_crossers_move_across_or_against_the_egos_heading():
+    rows = np.stack(
+        [
+            agent_row(20.0, 15.0, vx=0.0, vy=-7.0, yaw=-math.pi / 2),  # crossing from the right
+            agent_row(30.0, -3.5, vx=-10.0, yaw=math.pi),  # oncoming
+            agent_row(15.0, 0.0, vx=10.0),  # ahead, the ego's way
+            agent_row(20.0, 15.0, yaw=-math.pi / 2),  # waiting at its line
+            agent_row(20.0, -15.0, vx=4.0, vy=4.0, yaw=math.pi / 4 + 0.05),  # just past 45 deg
+        ]
+    )
+    assert crossers(rows, np.ones(5, bool)).tolist() == [True, True, False, False, True]
+    assert not crossers(rows, np.zeros(5, bool)).any()
+
+
+def crossing_lane(x: float, points: int = 20, spacing: float = 5.0):
+    """One lane token polyline across the ego's way at ``x``, driven towards -y."""
+    lane = np.zeros((1, points, len(LANE_FEATURES)))
+    lane[0, :, LANE_FEATURES.index("x")] = x
+    lane[0, :, LANE_FEATURES.index("y")] = 40.0 - spacing * np.arange(points)
+    lane[0, :, LANE_FEATURES.index("sin_yaw")] = -1.0
+    return lane, np.ones((1, points), bool)
+
+
+@pytest.mark.parametrize("with_lanes", [False, True])
+def test_the_crossing_check_stops_short_of_a_crossing_cars_way_but_never_in_it(with_lanes):
+    cruise = Control(0, 0.3, 0.0)
+    lanes = crossing_lane(20.0) if with_lanes else None
+    base = GuardConfig()
+    crossing = dataclasses.replace(base, crossing_horizon_s=3.0)
+    mask = np.array([True])
+    # the ego at 8 m/s reaches x = 20 in about 2.5 s, the car from the right at 7 m/s the
+    # ego's line (y = 0) in about 2.1 s: the 1 s and the leaders' checks see nothing
+    car = agent_row(20.0, 15.0, vy=-7.0, yaw=-math.pi / 2)[None]
+    assert guard_control(cruise, car, mask, 8.0, base, ACTUATION, BICYCLE, lanes) == (cruise, None)
+    control, reason = guard_control(cruise, car, mask, 8.0, crossing, ACTUATION, BICYCLE, lanes)
+    assert control == Control(1, 0.0, 0.0) and "crossing agent 0" in reason
+    # in its way already (the car 10 m off at x = 2): braking would stop the ego there
+    inside = agent_row(2.0, 10.0, vy=-7.0, yaw=-math.pi / 2)[None]
+    lanes = crossing_lane(2.0) if with_lanes else None
+    assert guard_control(cruise, inside, mask, 8.0, crossing, ACTUATION, BICYCLE, lanes) == (
+        cruise,
+        None,
+    )
+    # a car that has crossed already and drives away is no reason to wait
+    gone = agent_row(20.0, -6.0, vy=-7.0, yaw=-math.pi / 2)[None]
+    assert guard_control(cruise, gone, mask, 8.0, crossing, ACTUATION, BICYCLE) == (cruise, None)
+    # a braking ego is left alone
+    brake = Control(1, 0.0, 0.0)
+    assert guard_control(brake, car, mask, 8.0, crossing, ACTUATION, BICYCLE) == (brake, None)
+
+
+def test_the_crossing_gap_keeps_the_ego_out_of_the_way_just_ahead_of_a_car():
+    cruise = Control(0, 0.3, 0.0)
+    mask = np.array([True])
+    # the ego (at 10 m/s) is past the car's line (x = 25) a few tenths of a second before the
+    # car gets there, and can stop short of it
+    car = agent_row(25.0, 24.0, vy=-7.0, yaw=-math.pi / 2)[None]
+    no_gap = GuardConfig(crossing_horizon_s=3.0, crossing_gap_s=0.0)
+    assert guard_control(cruise, car, mask, 10.0, no_gap, ACTUATION, BICYCLE) == (cruise, None)
+    gap = dataclasses.replace(no_gap, crossing_gap_s=1.5)
+    control, reason = guard_control(cruise, car, mask, 10.0, gap, ACTUATION, BICYCLE)
+    assert control == Control(1, 0.0, 0.0) and "crossing agent 0" in reason
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "named"),
+    [
+        ({"crossing_horizon_s": 0.0}, "crossing_horizon_s"),
+        ({"crossing_horizon_s": "3"}, "crossing_horizon_s"),
+        ({"crossing_horizon_s": 0.05}, "crossing_horizon_s"),
+        ({"crossing_gap_s": -0.5}, "crossing_gap_s"),
+        ({"crossing_gap_s": float("nan")}, "crossing_gap_s"),
+        ({"crossing_gap_s": True}, "crossing_gap_s"),
+        ({"crossing_forecast": "straight"}, "crossing_forecast"),
+    ],
+)
+def test_bad_crossing_settings_are_named(kwargs, named):
+    with pytest.raises(ValueError, match=named):
+        GuardConfig(**kwargs)

@@ -48,6 +48,13 @@ def test_variant_settings_reach_the_planner():
     assert policy.config.guard.agent_braking
     with pytest.raises(ValueError, match="follow.*'soon'"):
         make_policy("hydranext@follow=soon")
+    crossing = make_policy("hydranext@crossing=2.5,crossing_gap=0.5").config.guard
+    assert (crossing.crossing_horizon_s, crossing.crossing_gap_s) == (2.5, 0.5)
+    assert make_policy("hydranext@crossing=off").config.guard.crossing_horizon_s is None
+    with pytest.raises(ValueError, match="crossing_gap.*-1"):
+        make_policy("hydranext@crossing_gap=-1")
+    with pytest.raises(ValueError, match="crossing check is the guard's"):
+        make_policy("hydranext@guard=off,crossing=3")
     with pytest.raises(ValueError, match="guard"):
         make_policy("hydranext@guard=off,unavoidable=on")
     with pytest.raises(ValueError, match="guard"):
