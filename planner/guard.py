@@ -117,6 +117,10 @@ class GuardConfig:
         :func:`planner.token_forecast.observed_accelerations`; one that sped up keeps its
         speed; chosen on the validation seeds: the dense highway 90 -> 95 %, the suite 91.7 ->
         95.0 %). Off: every agent keeps its observed speed.
+    follow_headway_s : float
+        The time headway the leaders' check keeps behind each leader: the leaders' boxes are
+        lengthened backward by the ego's speed times this [s], so that holding a control that
+        closes in to within that headway counts as reaching the leader (0: their boxes alone).
     crossing_horizon_s : float or None
         How long the control is held against the crossing agents alone (moving, heading more
         than 45 degrees away from the ego's heading: crossing, entering a ring ahead of it, or
@@ -148,6 +152,7 @@ class GuardConfig:
     follow_horizon_s: float | None = 3.0
     follow_lateral_m: float = 2.0
     agent_braking: bool = True
+    follow_headway_s: float = 0.0
     crossing_horizon_s: float | None = None
     crossing_gap_s: float = 1.0
     crossing_forecast: str = "lane"
@@ -183,11 +188,12 @@ class GuardConfig:
                 raise ValueError(f"{name} must be positive and finite, got {value!r}")
             if self.dt > value:
                 raise ValueError(f"dt ({self.dt}) must not exceed {name} ({value})")
-        value = self.crossing_gap_s
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ValueError(f"crossing_gap_s must be a number, got {value!r}")
-        if not (np.isfinite(value) and value >= 0):
-            raise ValueError(f"crossing_gap_s must be finite and non-negative, got {value!r}")
+        for name in ("crossing_gap_s", "follow_headway_s"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ValueError(f"{name} must be a number, got {value!r}")
+            if not (np.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be finite and non-negative, got {value!r}")
         names = ("horizon_s", "dt", "margin_m", "emergency_horizon_s", "lane_half_width_m")
         for name in (*names, "follow_lateral_m"):
             value = getattr(self, name)
@@ -396,7 +402,10 @@ def guard_control(
     if config.follow_horizon_s is not None:
         follow = dataclasses.replace(config, horizon_s=config.follow_horizon_s)
         mask = leaders(agents, agent_mask, config.follow_lateral_m)
-        check = _collision_check(agents, mask, speed, follow, model, lanes, accelerations)
+        headway = config.follow_headway_s * max(float(speed), 0.0)
+        check = _collision_check(
+            agents, mask, speed, follow, model, lanes, accelerations, headway_m=headway
+        )
         guarded, reason = _follow_guard(control, check, follow, actuation)
         if reason is not None:
             return guarded, reason
@@ -591,6 +600,7 @@ def _collision_check(
     lanes: tuple[np.ndarray, np.ndarray] | None,
     accelerations: np.ndarray | None = None,
     gap_s: float = 0.0,
+    headway_m: float = 0.0,
 ):
     """Return ``check(control, actuation) -> (states, step, agent)``, or ``None``.
 
@@ -598,14 +608,16 @@ def _collision_check(
     rollout with its first collision (:func:`first_collision`) against the agents the ego can
     reach, moved as ``config.forecast`` says (forecast once, shared by every call), braking
     agents braking on with ``config.agent_braking``. With ``gap_s`` each agent's box reaches
-    forward by its observed speed times ``gap_s``. ``None`` when no
-    agent is within reach.
+    forward by its observed speed times ``gap_s``, and backward by
+    ``headway_m``. ``None`` when no agent is within reach.
     """
-    reach = None
-    if gap_s > 0:
+    shift = None
+    if gap_s > 0 or headway_m > 0:
         agents = np.asarray(agents, dtype=float).copy()
-        reach = gap_s * np.hypot(agents[:, _VX], agents[:, _VY])
-        agents[:, _LEN] += reach
+        ahead = gap_s * np.hypot(agents[:, _VX], agents[:, _VY])
+        agents[:, _LEN] += ahead + headway_m
+        # the box grows forward by ``ahead`` and backward by ``headway_m``: its centre moves
+        shift = 0.5 * (ahead - headway_m)
     mask = reachable(agents, agent_mask, speed, model.params, config)
     if not mask.any():
         return None
@@ -619,13 +631,11 @@ def _collision_check(
         if lanes is None:
             raise ValueError("the lane-following forecast needs the observation's lanes")
         paths = lane_following(agents, mask, *lanes, config.steps, config.dt, accelerations=braking)
-    elif braking is not None or gap_s > 0:
+    elif braking is not None or shift is not None:
         paths = constant_velocity(agents, config.steps, config.dt, braking)
-    if reach is not None:
-        # the lengthened box reaches forward only: its centre moves ahead by half the gap
-        shift = 0.5 * reach[None, :]
+    if shift is not None:
         paths = AgentPaths(
-            paths.centers + shift[..., None] * np.stack([paths.cos, paths.sin], axis=-1),
+            paths.centers + shift[None, :, None] * np.stack([paths.cos, paths.sin], axis=-1),
             paths.cos,
             paths.sin,
         )

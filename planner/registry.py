@@ -234,6 +234,11 @@ VARIANT_KEYS: dict[str, VariantKey] = {
         _guard_field("follow_horizon_s", "the leaders' check is the guard's, which is off"),
         "how long the guard holds the control against the leaders in the ego's way [s], or off",
     ),
+    "headway": VariantKey(
+        float,
+        _guard_field("follow_headway_s", "the leaders' check is the guard's, which is off"),
+        "the time headway the leaders' check keeps behind a leader [s] (0: none)",
+    ),
     "braking": VariantKey(
         _on_off,
         _guard_field("agent_braking", "the agents' braking is the guard's forecast, which is off"),

@@ -545,3 +545,21 @@ def test_the_crossing_gap_keeps_the_ego_out_of_the_way_just_ahead_of_a_car():
 def test_bad_crossing_settings_are_named(kwargs, named):
     with pytest.raises(ValueError, match=named):
         GuardConfig(**kwargs)
+
+
+def test_the_leaders_headway_brakes_behind_a_leader_that_is_too_close():
+    cruise = Control(0, 0.3, 0.0)
+    mask = np.array([True])
+    plain = GuardConfig()
+    headway = dataclasses.replace(plain, follow_headway_s=0.5)
+    # both at 25 m/s, 14 m between the centres: 8.6 m between the bumpers (with the margins),
+    # a headway of 0.34 s; holding the throttle never reaches the car itself
+    close = agent_row(14.0, 0.0, vx=25.0)[None]
+    assert guard_control(cruise, close, mask, 25.0, plain, ACTUATION, BICYCLE) == (cruise, None)
+    control, reason = guard_control(cruise, close, mask, 25.0, headway, ACTUATION, BICYCLE)
+    assert control == Control(1, 0.0, 0.0) and "leader 0" in reason
+    # 1 s of headway (30 m between the centres) is more than the 0.5 s it keeps
+    far = agent_row(30.0, 0.0, vx=25.0)[None]
+    assert guard_control(cruise, far, mask, 25.0, headway, ACTUATION, BICYCLE) == (cruise, None)
+    with pytest.raises(ValueError, match="follow_headway_s"):
+        GuardConfig(follow_headway_s=-0.1)

@@ -48,6 +48,8 @@ def test_variant_settings_reach_the_planner():
     assert policy.config.guard.agent_braking
     with pytest.raises(ValueError, match="follow.*'soon'"):
         make_policy("hydranext@follow=soon")
+    assert make_policy("hydranext@headway=0.5").config.guard.follow_headway_s == 0.5
+    assert policy.config.guard.follow_headway_s == 0.0
     crossing = make_policy("hydranext@crossing=2.5,crossing_gap=0.5").config.guard
     assert (crossing.crossing_horizon_s, crossing.crossing_gap_s) == (2.5, 0.5)
     assert make_policy("hydranext@crossing=off").config.guard.crossing_horizon_s is None
