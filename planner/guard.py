@@ -132,6 +132,11 @@ class GuardConfig:
     crossing_forecast : {"cv", "lane"}
         How the crossing agents move in that check (:mod:`planner.token_forecast`); ``"cv"``
         where the caller passes no lanes.
+    road_half_width_m : float or None
+        Road keeping: when the ego's centre is within this of an observed lane centreline [m]
+        and holding the control for ``horizon_s`` takes it farther from all of them, the
+        smallest steer change that keeps it on them (and hits nobody) replaces the steer;
+        ``None``: no such rule.
 
     Raises
     ------
@@ -156,6 +161,7 @@ class GuardConfig:
     crossing_horizon_s: float | None = None
     crossing_gap_s: float = 1.0
     crossing_forecast: str = "lane"
+    road_half_width_m: float | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.agent_braking, bool):
@@ -194,6 +200,12 @@ class GuardConfig:
                 raise ValueError(f"{name} must be a number, got {value!r}")
             if not (np.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be finite and non-negative, got {value!r}")
+        if self.road_half_width_m is not None:
+            value = self.road_half_width_m
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ValueError(f"road_half_width_m must be a number or None, got {value!r}")
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"road_half_width_m must be positive and finite, got {value!r}")
         names = ("horizon_s", "dt", "margin_m", "emergency_horizon_s", "lane_half_width_m")
         for name in (*names, "follow_lateral_m"):
             value = getattr(self, name)
@@ -369,6 +381,7 @@ def guard_control(
     model: KinematicBicycle,
     lanes: tuple[np.ndarray, np.ndarray] | None = None,
     accelerations: np.ndarray | None = None,
+    route: np.ndarray | None = None,
 ) -> tuple[Control, str | None]:
     """Return the control to apply and, when the guard brakes or steers, why.
 
@@ -389,6 +402,11 @@ def guard_control(
     accelerations : ndarray, shape (K,), optional
         The agents' observed accelerations along their heading [m/s^2], for
         ``config.agent_braking``.
+    route : ndarray, shape (R, 2), optional
+        The observation's route points ahead (ego frame), for the crossing check: there the
+        ego drives the held control's speeds along the route (:func:`along_route`), since the
+        steer of the moment is no forecast of a turn across a junction; without a route, the
+        held control's own path.
 
     Returns
     -------
@@ -397,8 +415,37 @@ def guard_control(
     """
     near = _collision_check(agents, agent_mask, speed, config, model, lanes, accelerations)
     guarded, reason = _near_guard(control, near, agents, config, actuation, lanes)
-    if reason is not None or control.brake:
-        return guarded, reason
+    if reason is None and not control.brake:
+        guarded, reason = _longer_checks(
+            control,
+            agents,
+            agent_mask,
+            speed,
+            config,
+            actuation,
+            model,
+            lanes,
+            accelerations,
+            route,
+        )
+    if reason is None and config.road_half_width_m is not None and lanes is not None:
+        guarded, reason = _road_guard(control, near, speed, config, actuation, model, lanes)
+    return guarded, reason
+
+
+def _longer_checks(
+    control: Control,
+    agents: np.ndarray,
+    agent_mask: np.ndarray,
+    speed: float,
+    config: GuardConfig,
+    actuation: ActuationMap,
+    model: KinematicBicycle,
+    lanes: tuple[np.ndarray, np.ndarray] | None,
+    accelerations: np.ndarray | None,
+    route: np.ndarray | None,
+) -> tuple[Control, str | None]:
+    """Apply the leaders' and the crossing checks of :func:`guard_control`, in that order."""
     if config.follow_horizon_s is not None:
         follow = dataclasses.replace(config, horizon_s=config.follow_horizon_s)
         mask = leaders(agents, agent_mask, config.follow_lateral_m)
@@ -416,9 +463,55 @@ def guard_control(
         )
         mask = crossers(agents, agent_mask)
         check = _collision_check(
-            agents, mask, speed, crossing, model, lanes, accelerations, config.crossing_gap_s
+            agents,
+            mask,
+            speed,
+            crossing,
+            model,
+            lanes,
+            accelerations,
+            config.crossing_gap_s,
+            route=route,
         )
         return _crossing_guard(control, check, crossing, actuation)
+    return control, None
+
+
+ROAD_STEER_CHANGES = tuple(round(0.05 * k * sign, 2) for k in range(1, 11) for sign in (1, -1))
+"""Steer changes the road-keeping rule tries, the smallest first: +-0.05 to +-0.5."""
+
+
+def _road_guard(
+    control: Control,
+    near,
+    speed: float,
+    config: GuardConfig,
+    actuation: ActuationMap,
+    model: KinematicBicycle,
+    lanes: tuple[np.ndarray, np.ndarray],
+) -> tuple[Control, str | None]:
+    """Apply the road-keeping rule of :func:`guard_control` over ``config.horizon_s``.
+
+    When the ego is on the observed lanes (within ``road_half_width_m`` of a centreline) and
+    holding the control leaves them, the smallest steer change (:data:`ROAD_STEER_CHANGES`)
+    that keeps it on them and hits nobody in the 1 s check (``near``) replaces the steer.
+    """
+    half = config.road_half_width_m
+    held = hold_rollout(control, speed, config.steps, actuation, model, config.dt)
+    if not on_lanes(held[:1], *lanes, half) or on_lanes(held, *lanes, half):
+        return control, None
+    for change in ROAD_STEER_CHANGES:
+        steer = min(max(control.steer + change, -1.0), 1.0)
+        if steer == control.steer:
+            continue
+        candidate = Control(control.brake, control.throttle, steer)
+        if near is not None:
+            states, hit, _ = near(candidate, actuation)
+        else:
+            states = hold_rollout(candidate, speed, config.steps, actuation, model, config.dt)
+            hit = None
+        if hit is None and on_lanes(states, *lanes, half):
+            return candidate, f"guard: holding the control leaves the road; steering {change:+g}"
     return control, None
 
 
@@ -601,6 +694,7 @@ def _collision_check(
     accelerations: np.ndarray | None = None,
     gap_s: float = 0.0,
     headway_m: float = 0.0,
+    route: np.ndarray | None = None,
 ):
     """Return ``check(control, actuation) -> (states, step, agent)``, or ``None``.
 
@@ -609,7 +703,8 @@ def _collision_check(
     reach, moved as ``config.forecast`` says (forecast once, shared by every call), braking
     agents braking on with ``config.agent_braking``. With ``gap_s`` each agent's box reaches
     forward by its observed speed times ``gap_s``, and backward by
-    ``headway_m``. ``None`` when no agent is within reach.
+    ``headway_m``. With ``route`` the ego drives the rollout's speeds along the route
+    (:func:`along_route`). ``None`` when no agent is within reach.
     """
     shift = None
     if gap_s > 0 or headway_m > 0:
@@ -642,9 +737,50 @@ def _collision_check(
 
     def check(control: Control, actuation: ActuationMap):
         states = hold_rollout(control, speed, config.steps, actuation, model, config.dt)
+        if route is not None:
+            states = along_route(states, route)
         return (states, *first_collision(states, agents, mask, model.params, config, paths))
 
     return check
+
+
+def along_route(states: np.ndarray, route: np.ndarray) -> np.ndarray:
+    """Return the rollout ``states`` moved onto the route: the same distances, along the route.
+
+    Parameters
+    ----------
+    states : ndarray, shape (T+1, 4)
+        Ego-frame ``[x, y, yaw, v]`` from the origin (:func:`hold_rollout`).
+    route : ndarray, shape (R, 2)
+        Route points ahead of the ego (ego frame, in driving order); the path runs from the
+        ego's position through them, and on straight past the last.
+
+    Returns
+    -------
+    ndarray, shape (T+1, 4)
+        Positions and headings along that path at each step's distance driven; speeds kept.
+    """
+    points = np.asarray(route, dtype=float)
+    if points.ndim != 2 or points.shape[1] != 2 or not np.isfinite(points).all():
+        raise ValueError(f"route must be (R, 2) finite points, got shape {points.shape}")
+    path = np.vstack([np.zeros((1, 2)), points])
+    step = np.hypot(*np.diff(path, axis=0).T)
+    path = path[np.concatenate([[True], step > 1e-6])]
+    out = np.array(states, dtype=float, copy=True)
+    if len(path) < 2:
+        return out
+    arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
+    driven = np.concatenate(
+        [[0.0], np.cumsum(np.hypot(*np.diff(out[:, :2], axis=0).T) * np.sign(out[1:, 3]))]
+    )
+    driven = np.maximum(driven, 0.0)
+    segment = np.clip(np.searchsorted(arc, driven, side="right") - 1, 0, len(arc) - 2)
+    heading = np.arctan2(*(path[segment + 1] - path[segment]).T[::-1])
+    along = driven - arc[segment]
+    out[:, 0] = path[segment, 0] + along * np.cos(heading)
+    out[:, 1] = path[segment, 1] + along * np.sin(heading)
+    out[:, 2] = heading
+    return out
 
 
 def emergency_brake(

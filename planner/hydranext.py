@@ -692,7 +692,7 @@ class HydraNeXtPolicy(ProposalSampling, LearnedPolicy):
             if self.config.guard.agent_braking and previous is not None:
                 accelerations = observed_accelerations(previous, observation)
             control, reason = guard_control(
-                record.control, *scene, actuation, bicycle, lanes, accelerations
+                record.control, *scene, actuation, bicycle, lanes, accelerations, observation.route
             )
         except Exception as exc:  # noqa: BLE001 - the guard must never end an episode
             record.fallbacks.append(f"guard failed: {type(exc).__name__}: {exc}")

@@ -90,6 +90,15 @@ def _seconds_or_off(value: str) -> float | None:
         raise ValueError("must be a number of seconds or off") from None
 
 
+def _metres_or_off(value: str) -> float | None:
+    if value == "off":
+        return None
+    try:
+        return float(value)
+    except ValueError:
+        raise ValueError("must be a number of metres or off") from None
+
+
 def _checkpoint_dir(value: str) -> str:
     if not value:
         raise ValueError("empty checkpoint directory")
@@ -253,6 +262,11 @@ VARIANT_KEYS: dict[str, VariantKey] = {
         float,
         _guard_field("crossing_gap_s", "the crossing check is the guard's, which is off"),
         "the time gap the crossing check keeps in front of each crossing agent [s]",
+    ),
+    "road": VariantKey(
+        _metres_or_off,
+        _guard_field("road_half_width_m", "road keeping is the guard's, which is off"),
+        "road keeping: how far from a lane centreline the guard keeps the ego [m], or off",
     ),
     "forecast": VariantKey(
         str,

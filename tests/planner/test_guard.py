@@ -13,6 +13,7 @@ from dynamics.geometry import boxes_overlap
 from planner.guard import (
     ESCAPE_STEERS,
     GuardConfig,
+    along_route,
     crossers,
     emergency_accel,
     emergency_brake,
@@ -563,3 +564,77 @@ def test_the_leaders_headway_brakes_behind_a_leader_that_is_too_close():
     assert guard_control(cruise, far, mask, 25.0, headway, ACTUATION, BICYCLE) == (cruise, None)
     with pytest.raises(ValueError, match="follow_headway_s"):
         GuardConfig(follow_headway_s=-0.1)
+
+
+def test_along_route_keeps_the_distances_and_follows_the_route():
+    states = hold_rollout(Control(0, 0.3, 0.0), 8.0, 30, ACTUATION, BICYCLE)
+    # a left turn: 10 m straight on, then a quarter circle of radius 10 m (y to the right,
+    # so a left turn goes to negative y)
+    angle = np.linspace(0.0, math.pi / 2, 16)
+    turn = np.column_stack([10.0 + 10.0 * np.sin(angle), -10.0 * (1.0 - np.cos(angle))])
+    route = np.vstack([np.column_stack([np.arange(1.0, 10.0), np.zeros(9)]), turn])
+    moved = along_route(states, route)
+    driven = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(states[:, :2], axis=0).T))])
+    arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(moved[:, :2], axis=0).T))])
+    # the same distance along a chord of the polyline: equal to 1e-9 on straight pieces,
+    # shorter by at most the chord error of a 6-degree step on the arc
+    assert np.all(arc <= driven + 1e-9) and np.all(driven - arc <= 0.01 * driven + 1e-9)
+    assert np.allclose(moved[:, 3], states[:, 3])
+    assert moved[-1, 1] < -5.0 and moved[-1, 2] < -1.0  # turned left with the route
+    # past the route's end it goes on straight
+    far = along_route(states, np.array([[2.0, 0.0], [4.0, 0.0]]))
+    assert np.allclose(far[:, 1], 0.0) and np.isclose(far[-1, 0], driven[-1])
+    with pytest.raises(ValueError, match="route"):
+        along_route(states, np.zeros((3, 3)))
+
+
+def test_the_crossing_check_drives_the_route_through_a_left_turn():
+    cruise = Control(0, 0.3, 0.0)
+    mask = np.array([True])
+    crossing = GuardConfig(crossing_horizon_s=3.0)
+    angle = np.linspace(0.0, math.pi / 2, 16)
+    turn = np.column_stack([10.0 + 10.0 * np.sin(angle), -10.0 * (1.0 - np.cos(angle))])
+    route = np.vstack([np.column_stack([np.arange(5.0, 10.0), np.zeros(5)]), turn])
+    # an oncoming car in the lane to the left reaches the turn's crossing (x = 17.6) in
+    # about 2.2 s, as the ego does; holding the straight steer never meets it
+    oncoming = agent_row(40.0, -3.5, vx=-10.0, yaw=math.pi)[None]
+    assert guard_control(cruise, oncoming, mask, 8.0, crossing, ACTUATION, BICYCLE) == (
+        cruise,
+        None,
+    )
+    control, reason = guard_control(
+        cruise, oncoming, mask, 8.0, crossing, ACTUATION, BICYCLE, route=route
+    )
+    assert control == Control(1, 0.0, 0.0) and "crossing agent 0" in reason
+    # driving straight on (the route straight ahead) it is no reason to wait
+    straight = np.column_stack([np.arange(5.0, 55.0, 5.0), np.zeros(10)])
+    assert guard_control(
+        cruise, oncoming, mask, 8.0, crossing, ACTUATION, BICYCLE, route=straight
+    ) == (cruise, None)
+
+
+def test_road_keeping_takes_the_smallest_steer_change_that_stays_on_the_lanes():
+    lanes = lane_tokens(0.0)
+    mask = np.zeros(1, bool)
+    nobody = agent_row(50.0, 0.0)[None]
+    drift = Control(0, 0.3, 0.6)
+    keep = GuardConfig(road_half_width_m=1.0)
+    held = hold_rollout(drift, 10.0, keep.steps, ACTUATION, BICYCLE)
+    assert not on_lanes(held, *lanes, 1.0)
+    control, reason = guard_control(drift, nobody, mask, 10.0, keep, ACTUATION, BICYCLE, lanes)
+    assert "leaves the road" in reason and control.throttle == drift.throttle
+    kept = hold_rollout(control, 10.0, keep.steps, ACTUATION, BICYCLE)
+    assert on_lanes(kept, *lanes, 1.0)
+    # the smallest change: 0.05 less would still leave the lane
+    less = Control(0, 0.3, round(control.steer + 0.05, 2))
+    assert not on_lanes(hold_rollout(less, 10.0, keep.steps, ACTUATION, BICYCLE), *lanes, 1.0)
+    # off by default, without lanes, and for an ego that is off the lanes already
+    assert (
+        guard_control(drift, nobody, mask, 10.0, GuardConfig(), ACTUATION, BICYCLE, lanes)[1]
+        is None
+    )
+    assert guard_control(drift, nobody, mask, 10.0, keep, ACTUATION, BICYCLE)[1] is None
+    off = lane_tokens(3.0)
+    assert guard_control(drift, nobody, mask, 10.0, keep, ACTUATION, BICYCLE, off)[1] is None
+    with pytest.raises(ValueError, match="road_half_width_m"):
+        GuardConfig(road_half_width_m=0.0)
