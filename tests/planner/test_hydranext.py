@@ -351,7 +351,7 @@ def test_the_guard_gets_the_agents_accelerations_from_the_step_before(
     real = hn.guard_control
 
     def recording(*args):
-        seen.append(args[-1])
+        seen.append(args[8])  # accelerations (args[9] is the route)
         return real(*args)
 
     monkeypatch.setattr(hn, "guard_control", recording)
