@@ -132,6 +132,11 @@ class GuardConfig:
     crossing_forecast : {"cv", "lane"}
         How the crossing agents move in that check (:mod:`planner.token_forecast`); ``"cv"``
         where the caller passes no lanes.
+    crossing_brake_delay_s : float
+        The crossing check brakes only when holding the control this much longer [s] and
+        braking then would no longer stop short of the crossing agent's way: far from the
+        crossing it does not brake for a car that will have passed (0: brake as soon as
+        holding the control reaches a way that braking now stays clear of).
     road_half_width_m : float or None
         Road keeping: when the ego's centre is within this of an observed lane centreline [m]
         and holding the control for ``horizon_s`` takes it farther from all of them, the
@@ -161,6 +166,7 @@ class GuardConfig:
     crossing_horizon_s: float | None = None
     crossing_gap_s: float = 1.0
     crossing_forecast: str = "lane"
+    crossing_brake_delay_s: float = 0.5
     road_half_width_m: float | None = None
 
     def __post_init__(self) -> None:
@@ -194,7 +200,7 @@ class GuardConfig:
                 raise ValueError(f"{name} must be positive and finite, got {value!r}")
             if self.dt > value:
                 raise ValueError(f"dt ({self.dt}) must not exceed {name} ({value})")
-        for name in ("crossing_gap_s", "follow_headway_s"):
+        for name in ("crossing_gap_s", "follow_headway_s", "crossing_brake_delay_s"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 raise ValueError(f"{name} must be a number, got {value!r}")
@@ -323,8 +329,12 @@ def hold_rollout(
     actuation: ActuationMap,
     model: KinematicBicycle,
     dt: float = 0.1,
+    brake_after: int | None = None,
 ) -> np.ndarray:
     """Roll one control tuple held for ``steps`` from the ego-frame origin, in plain floats.
+
+    With ``brake_after`` the control's throttle gives way to a full brake (the same steer)
+    from that step on.
 
     The same arithmetic as :func:`planner.refinement.rollout_batch` (the actuation map per
     step, the bicycle's Euler step; tests check equality), without numpy's per-call overhead on
@@ -347,6 +357,8 @@ def hold_rollout(
     out[0] = (x, y, yaw, v)
     for k in range(steps):
         fade = min(max(v / a.stop_speed, -1.0), 1.0)
+        if brake_after is not None and k >= brake_after:
+            braking = True
         if braking:
             accel = -a.brake_decel * fade
         else:
@@ -550,7 +562,8 @@ def _crossing_guard(
     """Apply the crossing rule of :func:`guard_control`: brake only where braking stays clear.
 
     A brake that still reaches the crossing agent's gap (the ego is in its way already) is
-    no better than going on: then the control is kept.
+    no better than going on: then the control is kept. So is a control after which a brake
+    ``crossing_brake_delay_s`` later still stops short: the ego need not brake yet.
     """
     if check is None:
         return control, None
@@ -561,6 +574,9 @@ def _crossing_guard(
     _, hit_stop, _ = check(stop, actuation)
     if hit_stop is not None:
         return control, None
+    delay = round(crossing.crossing_brake_delay_s / crossing.dt)
+    if delay > 0 and check(control, actuation, delay)[1] is None:
+        return control, None  # the ego can still stop short after holding the control longer
     return stop, (
         f"guard: holding the control takes crossing agent {agent}'s way in "
         f"{hit * crossing.dt:.1f} s; braking"
@@ -696,9 +712,10 @@ def _collision_check(
     headway_m: float = 0.0,
     route: np.ndarray | None = None,
 ):
-    """Return ``check(control, actuation) -> (states, step, agent)``, or ``None``.
+    """Return ``check(control, actuation, brake_after=None) -> (states, step, agent)``, or ``None``.
 
-    ``check`` holds the control for ``config.steps`` (:func:`hold_rollout`) and returns the
+    ``check`` holds the control for ``config.steps`` (:func:`hold_rollout`, braking from
+    ``brake_after`` on if given) and returns the
     rollout with its first collision (:func:`first_collision`) against the agents the ego can
     reach, moved as ``config.forecast`` says (forecast once, shared by every call), braking
     agents braking on with ``config.agent_braking``. With ``gap_s`` each agent's box reaches
@@ -735,8 +752,10 @@ def _collision_check(
             paths.sin,
         )
 
-    def check(control: Control, actuation: ActuationMap):
-        states = hold_rollout(control, speed, config.steps, actuation, model, config.dt)
+    def check(control: Control, actuation: ActuationMap, brake_after: int | None = None):
+        states = hold_rollout(
+            control, speed, config.steps, actuation, model, config.dt, brake_after
+        )
         if route is not None:
             states = along_route(states, route)
         return (states, *first_collision(states, agents, mask, model.params, config, paths))

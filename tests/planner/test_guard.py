@@ -495,7 +495,7 @@ def test_the_crossing_check_stops_short_of_a_crossing_cars_way_but_never_in_it(w
     cruise = Control(0, 0.3, 0.0)
     lanes = crossing_lane(20.0) if with_lanes else None
     base = GuardConfig()
-    crossing = dataclasses.replace(base, crossing_horizon_s=3.0)
+    crossing = dataclasses.replace(base, crossing_horizon_s=3.0, crossing_brake_delay_s=0.0)
     mask = np.array([True])
     # the ego at 8 m/s reaches x = 20 in about 2.5 s, the car from the right at 7 m/s the
     # ego's line (y = 0) in about 2.1 s: the 1 s and the leaders' checks see nothing
@@ -524,7 +524,7 @@ def test_the_crossing_gap_keeps_the_ego_out_of_the_way_just_ahead_of_a_car():
     # the ego (at 10 m/s) is past the car's line (x = 25) a few tenths of a second before the
     # car gets there, and can stop short of it
     car = agent_row(25.0, 24.0, vy=-7.0, yaw=-math.pi / 2)[None]
-    no_gap = GuardConfig(crossing_horizon_s=3.0, crossing_gap_s=0.0)
+    no_gap = GuardConfig(crossing_horizon_s=3.0, crossing_gap_s=0.0, crossing_brake_delay_s=0.0)
     assert guard_control(cruise, car, mask, 10.0, no_gap, ACTUATION, BICYCLE) == (cruise, None)
     gap = dataclasses.replace(no_gap, crossing_gap_s=1.5)
     control, reason = guard_control(cruise, car, mask, 10.0, gap, ACTUATION, BICYCLE)
@@ -591,7 +591,7 @@ def test_along_route_keeps_the_distances_and_follows_the_route():
 def test_the_crossing_check_drives_the_route_through_a_left_turn():
     cruise = Control(0, 0.3, 0.0)
     mask = np.array([True])
-    crossing = GuardConfig(crossing_horizon_s=3.0)
+    crossing = GuardConfig(crossing_horizon_s=3.0, crossing_brake_delay_s=0.0)
     angle = np.linspace(0.0, math.pi / 2, 16)
     turn = np.column_stack([10.0 + 10.0 * np.sin(angle), -10.0 * (1.0 - np.cos(angle))])
     route = np.vstack([np.column_stack([np.arange(5.0, 10.0), np.zeros(5)]), turn])
@@ -638,3 +638,31 @@ def test_road_keeping_takes_the_smallest_steer_change_that_stays_on_the_lanes():
     assert guard_control(drift, nobody, mask, 10.0, keep, ACTUATION, BICYCLE, off)[1] is None
     with pytest.raises(ValueError, match="road_half_width_m"):
         GuardConfig(road_half_width_m=0.0)
+
+
+def test_the_crossing_check_brakes_only_when_braking_later_would_not_stop_short():
+    cruise = Control(0, 0.3, 0.0)
+    mask = np.array([True])
+    now = GuardConfig(crossing_horizon_s=3.0, crossing_brake_delay_s=0.0)
+    later = dataclasses.replace(now, crossing_brake_delay_s=0.5)
+    # the car from the right of the first test: at 8 m/s and 20 m from its lane the ego can
+    # hold the throttle 0.5 s more and still stop short
+    car = agent_row(20.0, 15.0, vy=-7.0, yaw=-math.pi / 2)[None]
+    assert guard_control(cruise, car, mask, 8.0, now, ACTUATION, BICYCLE)[0].brake
+    assert guard_control(cruise, car, mask, 8.0, later, ACTUATION, BICYCLE) == (cruise, None)
+    # 4 m nearer, half a second later it could not: it brakes now
+    near = agent_row(16.0, 15.0, vy=-7.0, yaw=-math.pi / 2)[None]
+    control, reason = guard_control(cruise, near, mask, 8.0, later, ACTUATION, BICYCLE)
+    assert control == Control(1, 0.0, 0.0) and "crossing agent 0" in reason
+    with pytest.raises(ValueError, match="crossing_brake_delay_s"):
+        GuardConfig(crossing_brake_delay_s=-1.0)
+
+
+def test_hold_rollout_brakes_from_brake_after_on():
+    cruise = Control(0, 0.3, 0.1)
+    states = hold_rollout(cruise, 8.0, 20, ACTUATION, BICYCLE, brake_after=5)
+    held = hold_rollout(cruise, 8.0, 5, ACTUATION, BICYCLE)
+    assert np.array_equal(states[:6], held)
+    assert np.all(np.diff(states[5:, 3]) < 0)
+    braked = hold_rollout(Control(1, 0.0, 0.1), 8.0, 20, ACTUATION, BICYCLE, brake_after=0)
+    assert np.array_equal(braked, hold_rollout(Control(1, 0.0, 0.1), 8.0, 20, ACTUATION, BICYCLE))
