@@ -33,8 +33,10 @@ then brakes hard for the ego: a failure to give way). With ``GuardConfig.crossin
 unchanged control is also held for that horizon against the crossing agents alone (moving, and
 heading more than 45 degrees away from the ego: crossing, circulating in a ring ahead of its
 entry, or oncoming), each forecast along its observed lane with its box lengthened forward by
-``crossing_gap_s`` of its own travel, and the guard brakes when the control reaches one of them
-and the brake reaches none: it stops short of a crossing car's way, but never stops in it.
+``crossing_gap_s`` of its own travel, the ego driving the held speeds along its route; the
+guard brakes when the control reaches one of those boxes, braking now keeps the ego clear of
+the cars themselves, and braking ``crossing_brake_delay_s`` later would no longer keep it out of
+their gaps: it stops short of a crossing car's way, but never stops in it.
 
 The tokens carry no acceleration: with ``GuardConfig.agent_braking`` the caller passes each
 agent's change of speed since the previous observation
@@ -485,7 +487,10 @@ def _longer_checks(
             config.crossing_gap_s,
             route=route,
         )
-        return _crossing_guard(control, check, crossing, actuation)
+        plain = _collision_check(
+            agents, mask, speed, crossing, model, lanes, accelerations, route=route
+        )
+        return _crossing_guard(control, check, plain, crossing, actuation)
     return control, None
 
 
@@ -557,13 +562,15 @@ def crossers(agents: np.ndarray, agent_mask: np.ndarray, min_speed: float = 0.5)
 
 
 def _crossing_guard(
-    control: Control, check, crossing: GuardConfig, actuation: ActuationMap
+    control: Control, check, plain, crossing: GuardConfig, actuation: ActuationMap
 ) -> tuple[Control, str | None]:
     """Apply the crossing rule of :func:`guard_control`: brake only where braking stays clear.
 
-    A brake that still reaches the crossing agent's gap (the ego is in its way already) is
-    no better than going on: then the control is kept. So is a control after which a brake
-    ``crossing_brake_delay_s`` later still stops short: the ego need not brake yet.
+    ``check`` holds controls against the crossing agents' boxes with their time gaps,
+    ``plain`` against the boxes alone. A brake that still reaches a crossing agent's box (the
+    ego is in its way already) is no better than going on: then the control is kept. So is
+    a control after which a brake ``crossing_brake_delay_s`` later still keeps out of every
+    time gap: the ego need not brake yet.
     """
     if check is None:
         return control, None
@@ -571,8 +578,7 @@ def _crossing_guard(
     if hit is None:
         return control, None
     stop = Control(1, 0.0, control.steer)
-    _, hit_stop, _ = check(stop, actuation)
-    if hit_stop is not None:
+    if plain is not None and plain(stop, actuation)[1] is not None:
         return control, None
     delay = round(crossing.crossing_brake_delay_s / crossing.dt)
     if delay > 0 and check(control, actuation, delay)[1] is None:

@@ -503,9 +503,12 @@ def test_the_crossing_check_stops_short_of_a_crossing_cars_way_but_never_in_it(w
     assert guard_control(cruise, car, mask, 8.0, base, ACTUATION, BICYCLE, lanes) == (cruise, None)
     control, reason = guard_control(cruise, car, mask, 8.0, crossing, ACTUATION, BICYCLE, lanes)
     assert control == Control(1, 0.0, 0.0) and "crossing agent 0" in reason
-    # in its way already (the car 10 m off at x = 2): braking would stop the ego there
-    inside = agent_row(2.0, 10.0, vy=-7.0, yaw=-math.pi / 2)[None]
-    lanes = crossing_lane(2.0) if with_lanes else None
+    # in its way already (the car's lane 8 m ahead, within the stop): going on takes the car's
+    # time gap, but braking would stop the ego in its path when it arrives
+    inside = agent_row(8.0, 17.7, vy=-7.0, yaw=-math.pi / 2)[None]
+    lanes = crossing_lane(8.0) if with_lanes else None
+    no_gap = dataclasses.replace(crossing, crossing_gap_s=0.0)
+    assert guard_control(cruise, inside, mask, 8.0, no_gap, ACTUATION, BICYCLE, lanes)[1] is None
     assert guard_control(cruise, inside, mask, 8.0, crossing, ACTUATION, BICYCLE, lanes) == (
         cruise,
         None,
