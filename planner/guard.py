@@ -139,6 +139,9 @@ class GuardConfig:
         braking then would no longer stop short of the crossing agent's way: far from the
         crossing it does not brake for a car that will have passed (0: brake as soon as
         holding the control reaches a way that braking now stays clear of).
+    crossing_margin_m : float or None
+        The margin the crossing check adds to the ego's half length and half width [m], so
+        that the ego stops that far clear of a crossing car's path; ``None``: ``margin_m``.
     road_half_width_m : float or None
         Road keeping: when the ego's centre is within this of an observed lane centreline [m]
         and holding the control for ``horizon_s`` takes it farther from all of them, the
@@ -169,6 +172,7 @@ class GuardConfig:
     crossing_gap_s: float = 1.0
     crossing_forecast: str = "lane"
     crossing_brake_delay_s: float = 0.5
+    crossing_margin_m: float | None = None
     road_half_width_m: float | None = None
 
     def __post_init__(self) -> None:
@@ -202,6 +206,14 @@ class GuardConfig:
                 raise ValueError(f"{name} must be positive and finite, got {value!r}")
             if self.dt > value:
                 raise ValueError(f"dt ({self.dt}) must not exceed {name} ({value})")
+        if self.crossing_margin_m is not None:
+            value = self.crossing_margin_m
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ValueError(f"crossing_margin_m must be a number or None, got {value!r}")
+            if not (np.isfinite(value) and value >= 0):
+                raise ValueError(
+                    f"crossing_margin_m must be finite and non-negative, got {value!r}"
+                )
         for name in ("crossing_gap_s", "follow_headway_s", "crossing_brake_delay_s"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)):
@@ -472,8 +484,9 @@ def _longer_checks(
             return guarded, reason
     if config.crossing_horizon_s is not None:
         forecast = config.crossing_forecast if lanes is not None else "cv"
+        margin = config.margin_m if config.crossing_margin_m is None else config.crossing_margin_m
         crossing = dataclasses.replace(
-            config, horizon_s=config.crossing_horizon_s, forecast=forecast
+            config, horizon_s=config.crossing_horizon_s, forecast=forecast, margin_m=margin
         )
         mask = crossers(agents, agent_mask)
         check = _collision_check(

@@ -263,6 +263,11 @@ VARIANT_KEYS: dict[str, VariantKey] = {
         _guard_field("crossing_gap_s", "the crossing check is the guard's, which is off"),
         "the time gap the crossing check keeps in front of each crossing agent [s]",
     ),
+    "crossing_margin": VariantKey(
+        float,
+        _guard_field("crossing_margin_m", "the crossing check is the guard's, which is off"),
+        "how far clear of a crossing car's path the crossing check keeps the ego [m]",
+    ),
     "road": VariantKey(
         _metres_or_off,
         _guard_field("road_half_width_m", "road keeping is the guard's, which is off"),

@@ -544,6 +544,8 @@ def test_the_crossing_gap_keeps_the_ego_out_of_the_way_just_ahead_of_a_car():
         ({"crossing_gap_s": float("nan")}, "crossing_gap_s"),
         ({"crossing_gap_s": True}, "crossing_gap_s"),
         ({"crossing_forecast": "straight"}, "crossing_forecast"),
+        ({"crossing_margin_m": -0.1}, "crossing_margin_m"),
+        ({"crossing_margin_m": "1"}, "crossing_margin_m"),
     ],
 )
 def test_bad_crossing_settings_are_named(kwargs, named):
@@ -669,3 +671,16 @@ def test_hold_rollout_brakes_from_brake_after_on():
     assert np.all(np.diff(states[5:, 3]) < 0)
     braked = hold_rollout(Control(1, 0.0, 0.1), 8.0, 20, ACTUATION, BICYCLE, brake_after=0)
     assert np.array_equal(braked, hold_rollout(Control(1, 0.0, 0.1), 8.0, 20, ACTUATION, BICYCLE))
+
+
+def test_the_crossing_margin_widens_the_clearance_to_a_crossing_car():
+    cruise = Control(0, 0.3, 0.0)
+    mask = np.array([True])
+    base = GuardConfig(crossing_horizon_s=3.0, crossing_gap_s=0.0, crossing_brake_delay_s=0.0)
+    # a car crossing from the right just ahead of where the held ego gets to: clear with the
+    # 0.2 m margin, not with 1.5 m
+    car = agent_row(24.5, 12.0, vy=-7.0, yaw=-math.pi / 2)[None]
+    wide = dataclasses.replace(base, crossing_margin_m=1.5)
+    assert guard_control(cruise, car, mask, 8.0, base, ACTUATION, BICYCLE) == (cruise, None)
+    control, reason = guard_control(cruise, car, mask, 8.0, wide, ACTUATION, BICYCLE)
+    assert control == Control(1, 0.0, 0.0) and "crossing agent 0" in reason
