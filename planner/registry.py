@@ -263,6 +263,11 @@ VARIANT_KEYS: dict[str, VariantKey] = {
         _guard_field("crossing_gap_s", "the crossing check is the guard's, which is off"),
         "the time gap the crossing check keeps in front of each crossing agent [s]",
     ),
+    "crossing_delay": VariantKey(
+        float,
+        _guard_field("crossing_brake_delay_s", "the crossing check is the guard's, which is off"),
+        "how much longer the crossing check lets a control run before braking must begin [s]",
+    ),
     "crossing_margin": VariantKey(
         float,
         _guard_field("crossing_margin_m", "the crossing check is the guard's, which is off"),
