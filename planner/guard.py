@@ -126,7 +126,9 @@ class GuardConfig:
     crossing_horizon_s : float or None
         How long the control is held against the crossing agents alone (moving, heading more
         than 45 degrees away from the ego's heading: crossing, entering a ring ahead of it, or
-        oncoming), when the checks above leave it unchanged [s]; ``None``: no such check.
+        oncoming), when the checks above leave it unchanged [s] (3 s, with road keeping:
+        chosen on the junctions' validation seeds, 82.5 -> 90.0 % success, no failure to yield
+        left at the yield junction); ``None``: no such check.
     crossing_gap_s : float
         The time gap the crossing check keeps in front of each crossing agent: its box is
         lengthened forward by its speed times this [s], so the ego may not pass through where
@@ -145,7 +147,9 @@ class GuardConfig:
     road_half_width_m : float or None
         Road keeping: when the ego's centre is within this of an observed lane centreline [m]
         and holding the control for ``horizon_s`` takes it farther from all of them, the
-        smallest steer change that keeps it on them (and hits nobody) replaces the steer;
+        smallest steer change that keeps it on them (and hits nobody) replaces the steer (2 m:
+        highway-env's lanes are 4 m wide; chosen with the crossing check, it took the
+        roundabout entry's off-road stretches from 2 to 0 in 40 validation episodes);
         ``None``: no such rule.
 
     Raises
@@ -168,12 +172,12 @@ class GuardConfig:
     follow_lateral_m: float = 2.0
     agent_braking: bool = True
     follow_headway_s: float = 0.0
-    crossing_horizon_s: float | None = None
+    crossing_horizon_s: float | None = 3.0
     crossing_gap_s: float = 1.0
     crossing_forecast: str = "lane"
     crossing_brake_delay_s: float = 0.5
     crossing_margin_m: float | None = None
-    road_half_width_m: float | None = None
+    road_half_width_m: float | None = 2.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.agent_braking, bool):

@@ -633,11 +633,10 @@ def test_road_keeping_takes_the_smallest_steer_change_that_stays_on_the_lanes():
     # the smallest change: 0.05 less would still leave the lane
     less = Control(0, 0.3, round(control.steer + 0.05, 2))
     assert not on_lanes(hold_rollout(less, 10.0, keep.steps, ACTUATION, BICYCLE), *lanes, 1.0)
-    # off by default, without lanes, and for an ego that is off the lanes already
-    assert (
-        guard_control(drift, nobody, mask, 10.0, GuardConfig(), ACTUATION, BICYCLE, lanes)[1]
-        is None
-    )
+    # off (None), without lanes, and for an ego that is off the lanes already
+    no_road = GuardConfig(road_half_width_m=None)
+    assert guard_control(drift, nobody, mask, 10.0, no_road, ACTUATION, BICYCLE, lanes)[1] is None
+    assert GuardConfig().road_half_width_m == 2.0 and GuardConfig().crossing_horizon_s == 3.0
     assert guard_control(drift, nobody, mask, 10.0, keep, ACTUATION, BICYCLE)[1] is None
     off = lane_tokens(3.0)
     assert guard_control(drift, nobody, mask, 10.0, keep, ACTUATION, BICYCLE, off)[1] is None
