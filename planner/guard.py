@@ -38,6 +38,12 @@ guard brakes when the control reaches one of those boxes, braking now keeps the 
 the cars themselves, and braking ``crossing_brake_delay_s`` later would no longer keep it out of
 their gaps: it stops short of a crossing car's way, but never stops in it.
 
+The road-keeping rule (``GuardConfig.road_half_width_m``) is the one rule about the road: when
+the ego is on the observed lanes and holding the control for ``horizon_s`` takes it farther than
+that from every lane centreline, the smallest steer change that keeps it on them (and hits nobody
+within the horizon) replaces the steer. The learned planner pulls away from a roundabout's yield
+line and turns into the ring late and wide; this catches the turn-in.
+
 The tokens carry no acceleration: with ``GuardConfig.agent_braking`` the caller passes each
 agent's change of speed since the previous observation
 (:func:`planner.token_forecast.observed_accelerations`), and an agent that slowed is forecast to
@@ -202,34 +208,13 @@ class GuardConfig:
                 raise ValueError(f"emergency_decel must be positive and finite, got {value!r}")
         for name in ("follow_horizon_s", "crossing_horizon_s"):
             value = getattr(self, name)
-            if value is None:
-                continue
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ValueError(f"{name} must be a number or None, got {value!r}")
-            if not (np.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be positive and finite, got {value!r}")
-            if self.dt > value:
+            _check_number(name, value, optional=True, positive=True)
+            if value is not None and self.dt > value:
                 raise ValueError(f"dt ({self.dt}) must not exceed {name} ({value})")
-        if self.crossing_margin_m is not None:
-            value = self.crossing_margin_m
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ValueError(f"crossing_margin_m must be a number or None, got {value!r}")
-            if not (np.isfinite(value) and value >= 0):
-                raise ValueError(
-                    f"crossing_margin_m must be finite and non-negative, got {value!r}"
-                )
+        _check_number("crossing_margin_m", self.crossing_margin_m, optional=True, positive=False)
+        _check_number("road_half_width_m", self.road_half_width_m, optional=True, positive=True)
         for name in ("crossing_gap_s", "follow_headway_s", "crossing_brake_delay_s"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ValueError(f"{name} must be a number, got {value!r}")
-            if not (np.isfinite(value) and value >= 0):
-                raise ValueError(f"{name} must be finite and non-negative, got {value!r}")
-        if self.road_half_width_m is not None:
-            value = self.road_half_width_m
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ValueError(f"road_half_width_m must be a number or None, got {value!r}")
-            if not (np.isfinite(value) and value > 0):
-                raise ValueError(f"road_half_width_m must be positive and finite, got {value!r}")
+            _check_number(name, getattr(self, name), optional=False, positive=False)
         names = ("horizon_s", "dt", "margin_m", "emergency_horizon_s", "lane_half_width_m")
         for name in (*names, "follow_lateral_m"):
             value = getattr(self, name)
@@ -247,6 +232,22 @@ class GuardConfig:
     def steps(self) -> int:
         """Rollout steps."""
         return max(1, round(self.horizon_s / self.dt))
+
+
+def _check_number(name: str, value: object, *, optional: bool, positive: bool) -> None:
+    """Raise a ``ValueError`` naming ``name`` unless ``value`` is a finite number (or None).
+
+    ``positive``: it must be above zero, else at least zero.
+    """
+    if value is None and optional:
+        return
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        kind = "a number or None" if optional else "a number"
+        raise ValueError(f"{name} must be {kind}, got {value!r}")
+    if positive and not (np.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be positive and finite, got {value!r}")
+    if not positive and not (np.isfinite(value) and value >= 0):
+        raise ValueError(f"{name} must be finite and non-negative, got {value!r}")
 
 
 def first_collision(
