@@ -150,6 +150,10 @@ class GuardConfig:
     crossing_margin_m : float or None
         The margin the crossing check adds to the ego's half length and half width [m], so
         that the ego stops that far clear of a crossing car's path; ``None``: ``margin_m``.
+    crossing_hard_stop : bool
+        Whether the crossing check asks if a brake at ``emergency_decel`` (rather than the
+        actuation map's) still stops the ego clear of a crossing car before it gives up
+        braking.
     road_half_width_m : float or None
         Road keeping: when the ego's centre is within this of an observed lane centreline [m]
         and holding the control for ``horizon_s`` takes it farther from all of them, the
@@ -183,11 +187,14 @@ class GuardConfig:
     crossing_forecast: str = "lane"
     crossing_brake_delay_s: float = 0.5
     crossing_margin_m: float | None = None
+    crossing_hard_stop: bool = False
     road_half_width_m: float | None = 2.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.agent_braking, bool):
             raise ValueError(f"agent_braking must be a bool, got {self.agent_braking!r}")
+        if not isinstance(self.crossing_hard_stop, bool):
+            raise ValueError(f"crossing_hard_stop must be a bool, got {self.crossing_hard_stop!r}")
         if not isinstance(self.brake_unavoidable, bool):
             raise ValueError(f"brake_unavoidable must be a bool, got {self.brake_unavoidable!r}")
         for name in ("forecast", "crossing_forecast"):
@@ -596,7 +603,13 @@ def _crossing_guard(
     if hit is None:
         return control, None
     stop = Control(1, 0.0, control.steer)
-    if plain is not None and plain(stop, actuation)[1] is not None:
+    stop_map = actuation
+    if crossing.crossing_hard_stop and crossing.emergency_decel is not None:
+        # the emergency brake then takes the step to that deceleration if it must
+        stop_map = dataclasses.replace(
+            actuation, brake_decel=max(actuation.brake_decel, crossing.emergency_decel)
+        )
+    if plain is not None and plain(stop, stop_map)[1] is not None:
         return control, None
     delay = round(crossing.crossing_brake_delay_s / crossing.dt)
     if delay > 0 and check(control, actuation, delay)[1] is None:

@@ -268,6 +268,11 @@ VARIANT_KEYS: dict[str, VariantKey] = {
         _guard_field("crossing_brake_delay_s", "the crossing check is the guard's, which is off"),
         "how much longer the crossing check lets a control run before braking must begin [s]",
     ),
+    "crossing_hard": VariantKey(
+        _on_off,
+        _guard_field("crossing_hard_stop", "the crossing check is the guard's, which is off"),
+        "the crossing check judges the stop with the emergency brake's deceleration: on or off",
+    ),
     "crossing_margin": VariantKey(
         float,
         _guard_field("crossing_margin_m", "the crossing check is the guard's, which is off"),

@@ -683,3 +683,19 @@ def test_the_crossing_margin_widens_the_clearance_to_a_crossing_car():
     assert guard_control(cruise, car, mask, 8.0, base, ACTUATION, BICYCLE) == (cruise, None)
     control, reason = guard_control(cruise, car, mask, 8.0, wide, ACTUATION, BICYCLE)
     assert control == Control(1, 0.0, 0.0) and "crossing agent 0" in reason
+
+
+def test_the_crossing_check_can_judge_the_stop_with_the_emergency_brake():
+    cruise = Control(0, 0.3, 0.0)
+    mask = np.array([True])
+    base = GuardConfig(crossing_horizon_s=3.0, crossing_brake_delay_s=0.0)
+    hard = dataclasses.replace(base, crossing_hard_stop=True)
+    # at 10 m/s, a crossing car's lane 15 m ahead: 4 m/s^2 stops in it, 5 m/s^2 short of it
+    car = agent_row(15.0, 14.0, vy=-7.0, yaw=-math.pi / 2)[None]
+    assert guard_control(cruise, car, mask, 10.0, base, ACTUATION, BICYCLE) == (cruise, None)
+    control, reason = guard_control(cruise, car, mask, 10.0, hard, ACTUATION, BICYCLE)
+    assert control == Control(1, 0.0, 0.0) and "crossing agent 0" in reason
+    # and the emergency brake then takes the step to 5 m/s^2
+    assert emergency_brake(control, car, mask, 10.0, hard, ACTUATION, BICYCLE) is not None
+    with pytest.raises(ValueError, match="crossing_hard_stop"):
+        GuardConfig(crossing_hard_stop=1)
