@@ -207,12 +207,7 @@ class GuardConfig:
             if not (np.isfinite(value) and -1 <= value <= 1):
                 raise ValueError(f"escape_steers must lie in [-1, 1], got {value!r}")
         object.__setattr__(self, "escape_steers", steers)
-        if self.emergency_decel is not None:
-            value = self.emergency_decel
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ValueError(f"emergency_decel must be a number or None, got {value!r}")
-            if not (np.isfinite(value) and value > 0):
-                raise ValueError(f"emergency_decel must be positive and finite, got {value!r}")
+        _check_number("emergency_decel", self.emergency_decel, optional=True, positive=True)
         for name in ("follow_horizon_s", "crossing_horizon_s"):
             value = getattr(self, name)
             _check_number(name, value, optional=True, positive=True)
@@ -224,13 +219,7 @@ class GuardConfig:
             _check_number(name, getattr(self, name), optional=False, positive=False)
         names = ("horizon_s", "dt", "margin_m", "emergency_horizon_s", "lane_half_width_m")
         for name in (*names, "follow_lateral_m"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ValueError(f"{name} must be a number, got {value!r}")
-            if name == "margin_m" and not (np.isfinite(value) and value >= 0):
-                raise ValueError(f"margin_m must be finite and non-negative, got {value!r}")
-            if name != "margin_m" and not (np.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be positive and finite, got {value!r}")
+            _check_number(name, getattr(self, name), optional=False, positive=name != "margin_m")
         for name in ("horizon_s", "emergency_horizon_s"):
             if self.dt > getattr(self, name):
                 raise ValueError(f"dt ({self.dt}) must not exceed {name} ({getattr(self, name)})")
@@ -453,38 +442,8 @@ def guard_control(
     """
     near = _collision_check(agents, agent_mask, speed, config, model, lanes, accelerations)
     guarded, reason = _near_guard(control, near, agents, config, actuation, lanes)
-    if reason is None and not control.brake:
-        guarded, reason = _longer_checks(
-            control,
-            agents,
-            agent_mask,
-            speed,
-            config,
-            actuation,
-            model,
-            lanes,
-            accelerations,
-            route,
-        )
-    if reason is None and config.road_half_width_m is not None and lanes is not None:
-        guarded, reason = _road_guard(control, near, speed, config, actuation, model, lanes)
-    return guarded, reason
-
-
-def _longer_checks(
-    control: Control,
-    agents: np.ndarray,
-    agent_mask: np.ndarray,
-    speed: float,
-    config: GuardConfig,
-    actuation: ActuationMap,
-    model: KinematicBicycle,
-    lanes: tuple[np.ndarray, np.ndarray] | None,
-    accelerations: np.ndarray | None,
-    route: np.ndarray | None,
-) -> tuple[Control, str | None]:
-    """Apply the leaders' and the crossing checks of :func:`guard_control`, in that order."""
-    if config.follow_horizon_s is not None:
+    longer = reason is None and not control.brake
+    if longer and config.follow_horizon_s is not None:
         follow = dataclasses.replace(config, horizon_s=config.follow_horizon_s)
         mask = leaders(agents, agent_mask, config.follow_lateral_m)
         headway = config.follow_headway_s * max(float(speed), 0.0)
@@ -492,9 +451,7 @@ def _longer_checks(
             agents, mask, speed, follow, model, lanes, accelerations, headway_m=headway
         )
         guarded, reason = _follow_guard(control, check, follow, actuation)
-        if reason is not None:
-            return guarded, reason
-    if config.crossing_horizon_s is not None:
+    if longer and reason is None and config.crossing_horizon_s is not None:
         forecast = config.crossing_forecast if lanes is not None else "cv"
         margin = config.margin_m if config.crossing_margin_m is None else config.crossing_margin_m
         crossing = dataclasses.replace(
@@ -512,11 +469,10 @@ def _longer_checks(
             config.crossing_gap_s,
             route=route,
         )
-        plain = _collision_check(
-            agents, mask, speed, crossing, model, lanes, accelerations, route=route
-        )
-        return _crossing_guard(control, check, plain, crossing, actuation)
-    return control, None
+        guarded, reason = _crossing_guard(control, check, crossing, actuation)
+    if reason is None and config.road_half_width_m is not None and lanes is not None:
+        guarded, reason = _road_guard(control, near, speed, config, actuation, model, lanes)
+    return guarded, reason
 
 
 ROAD_STEER_CHANGES = tuple(round(0.05 * k * sign, 2) for k in range(1, 11) for sign in (1, -1))
@@ -587,12 +543,12 @@ def crossers(agents: np.ndarray, agent_mask: np.ndarray, min_speed: float = 0.5)
 
 
 def _crossing_guard(
-    control: Control, check, plain, crossing: GuardConfig, actuation: ActuationMap
+    control: Control, check, crossing: GuardConfig, actuation: ActuationMap
 ) -> tuple[Control, str | None]:
     """Apply the crossing rule of :func:`guard_control`: brake only where braking stays clear.
 
-    ``check`` holds controls against the crossing agents' boxes with their time gaps,
-    ``plain`` against the boxes alone. A brake that still reaches a crossing agent's box (the
+    ``check`` holds controls against the crossing agents' boxes with their time gaps, or
+    (``gap=False``) against the boxes alone. A brake that still reaches a crossing agent's box (the
     ego is in its way already) is no better than going on: then the control is kept. So is
     a control after which a brake ``crossing_brake_delay_s`` later still keeps out of every
     time gap: the ego need not brake yet.
@@ -609,7 +565,7 @@ def _crossing_guard(
         stop_map = dataclasses.replace(
             actuation, brake_decel=max(actuation.brake_decel, crossing.emergency_decel)
         )
-    if plain is not None and plain(stop, stop_map)[1] is not None:
+    if check(stop, stop_map, gap=False)[1] is not None:
         return control, None
     delay = round(crossing.crossing_brake_delay_s / crossing.dt)
     if delay > 0 and check(control, actuation, delay)[1] is None:
@@ -749,20 +705,21 @@ def _collision_check(
     headway_m: float = 0.0,
     route: np.ndarray | None = None,
 ):
-    """Return ``check(control, actuation, brake_after=None) -> (states, step, agent)``, or ``None``.
+    """Return ``check(control, actuation, brake_after=None, gap=True)``, or ``None``.
 
     ``check`` holds the control for ``config.steps`` (:func:`hold_rollout`, braking from
-    ``brake_after`` on if given) and returns the
-    rollout with its first collision (:func:`first_collision`) against the agents the ego can
-    reach, moved as ``config.forecast`` says (forecast once, shared by every call), braking
-    agents braking on with ``config.agent_braking``. With ``gap_s`` each agent's box reaches
-    forward by its observed speed times ``gap_s``, and backward by
-    ``headway_m``. With ``route`` the ego drives the rollout's speeds along the route
-    (:func:`along_route`). ``None`` when no agent is within reach.
+    ``brake_after`` on if given) and returns ``(states, step, agent)``: the rollout with its
+    first collision (:func:`first_collision`) against the agents the ego can reach, moved as
+    ``config.forecast`` says (forecast once, shared by every call), braking agents braking on
+    with ``config.agent_braking``. With ``gap_s`` each agent's box reaches forward by its
+    observed speed times ``gap_s``, and backward by ``headway_m`` (``gap=False``: against the
+    boxes alone, on the same forecast). With ``route`` the ego drives the rollout's speeds
+    along the route (:func:`along_route`). ``None`` when no agent is within reach.
     """
-    shift = None
+    plain_agents = np.asarray(agents, dtype=float)
+    agents, shift = plain_agents, None
     if gap_s > 0 or headway_m > 0:
-        agents = np.asarray(agents, dtype=float).copy()
+        agents = plain_agents.copy()
         ahead = gap_s * np.hypot(agents[:, _VX], agents[:, _VY])
         agents[:, _LEN] += ahead + headway_m
         # the box grows forward by ``ahead`` and backward by ``headway_m``: its centre moves
@@ -782,20 +739,31 @@ def _collision_check(
         paths = lane_following(agents, mask, *lanes, config.steps, config.dt, accelerations=braking)
     elif braking is not None or shift is not None:
         paths = constant_velocity(agents, config.steps, config.dt, braking)
+    plain = (plain_agents, mask, paths)
     if shift is not None:
+        # the agents the plain boxes can reach are among those the lengthened ones can
+        plain = (
+            plain_agents,
+            reachable(plain_agents, agent_mask, speed, model.params, config),
+            paths,
+        )
         paths = AgentPaths(
             paths.centers + shift[None, :, None] * np.stack([paths.cos, paths.sin], axis=-1),
             paths.cos,
             paths.sin,
         )
+    lengthened = (agents, mask, paths)
 
-    def check(control: Control, actuation: ActuationMap, brake_after: int | None = None):
+    def check(
+        control: Control, actuation: ActuationMap, brake_after: int | None = None, gap: bool = True
+    ):
         states = hold_rollout(
             control, speed, config.steps, actuation, model, config.dt, brake_after
         )
         if route is not None:
             states = along_route(states, route)
-        return (states, *first_collision(states, agents, mask, model.params, config, paths))
+        tokens, valid, forecast = lengthened if gap else plain
+        return (states, *first_collision(states, tokens, valid, model.params, config, forecast))
 
     return check
 
