@@ -81,22 +81,22 @@ def _on_off(value: str) -> bool:
     return value == "on"
 
 
-def _seconds_or_off(value: str) -> float | None:
-    if value == "off":
-        return None
-    try:
-        return float(value)
-    except ValueError:
-        raise ValueError("must be a number of seconds or off") from None
+def _number_or_off(unit: str) -> Callable[[str], float | None]:
+    """Return a parser of ``off`` (``None``) or a number, whose error names ``unit``."""
+
+    def parse(value: str) -> float | None:
+        if value == "off":
+            return None
+        try:
+            return float(value)
+        except ValueError:
+            raise ValueError(f"must be a number of {unit} or off") from None
+
+    return parse
 
 
-def _metres_or_off(value: str) -> float | None:
-    if value == "off":
-        return None
-    try:
-        return float(value)
-    except ValueError:
-        raise ValueError("must be a number of metres or off") from None
+_seconds_or_off = _number_or_off("seconds")
+_metres_or_off = _number_or_off("metres")
 
 
 def _checkpoint_dir(value: str) -> str:
