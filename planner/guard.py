@@ -150,6 +150,12 @@ class GuardConfig:
     crossing_margin_m : float or None
         The margin the crossing check adds to the ego's half length and half width [m], so
         that the ego stops that far clear of a crossing car's path; ``None``: ``margin_m``.
+    crossing_speed_up : bool
+        In the crossing check, an agent that sped up since the previous observation (with
+        ``agent_braking``'s accelerations and the lane forecast) is forecast to speed up on at
+        that rate along its lane, to the lane's speed limit, and one pulling away from a stop
+        counts as crossing: a priority car that waited for other traffic and moves off. Off:
+        it keeps its observed speed.
     crossing_hard_stop : bool
         Whether the crossing check asks if a brake at ``emergency_decel`` (rather than the
         actuation map's) still stops the ego clear of a crossing car before it gives up
@@ -188,15 +194,15 @@ class GuardConfig:
     crossing_brake_delay_s: float = 0.5
     crossing_margin_m: float | None = None
     crossing_hard_stop: bool = False
+    crossing_speed_up: bool = True
     road_half_width_m: float | None = 2.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.agent_braking, bool):
             raise ValueError(f"agent_braking must be a bool, got {self.agent_braking!r}")
-        if not isinstance(self.crossing_hard_stop, bool):
-            raise ValueError(f"crossing_hard_stop must be a bool, got {self.crossing_hard_stop!r}")
-        if not isinstance(self.brake_unavoidable, bool):
-            raise ValueError(f"brake_unavoidable must be a bool, got {self.brake_unavoidable!r}")
+        for name in ("crossing_hard_stop", "crossing_speed_up", "brake_unavoidable"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be a bool, got {getattr(self, name)!r}")
         for name in ("forecast", "crossing_forecast"):
             if getattr(self, name) not in FORECASTS:
                 raise ValueError(f"{name} must be one of {FORECASTS}, got {getattr(self, name)!r}")
@@ -320,11 +326,13 @@ def reachable(
     speed: float,
     params: VehicleParams,
     config: GuardConfig,
+    accelerations: np.ndarray | None = None,
 ) -> np.ndarray:
     """Return the mask of agents the ego could touch within the horizon (a cheap bound).
 
     An agent is dropped when its distance exceeds what both can cover in ``horizon_s`` (the
-    ego at most at ``speed + max_accel * horizon_s``) plus both half diagonals and the margin.
+    ego at most at ``speed + max_accel * horizon_s``, an agent at its speed, or speeding up at
+    its positive ``accelerations`` (K,) where given) plus both half diagonals and the margin.
     """
     tokens = np.asarray(agents, dtype=float)
     mask = np.asarray(agent_mask, dtype=bool).copy()
@@ -332,6 +340,8 @@ def reachable(
     ego_reach = (abs(speed) + params.max_accel * horizon) * horizon
     ego_half = np.hypot(0.5 * params.length, 0.5 * params.width) + config.margin_m
     agent_reach = np.hypot(tokens[:, _VX], tokens[:, _VY]) * horizon
+    if accelerations is not None:
+        agent_reach += 0.5 * np.maximum(np.asarray(accelerations, dtype=float), 0.0) * horizon**2
     agent_half = 0.5 * np.hypot(tokens[:, _LEN], tokens[:, _WID])
     distance = np.hypot(tokens[:, _X], tokens[:, _Y])
     return mask & (distance <= ego_reach + agent_reach + ego_half + agent_half)
@@ -457,7 +467,8 @@ def guard_control(
         crossing = dataclasses.replace(
             config, horizon_s=config.crossing_horizon_s, forecast=forecast, margin_m=margin
         )
-        mask = crossers(agents, agent_mask)
+        speed_up = crossing.crossing_speed_up and forecast == "lane"
+        mask = crossers(agents, agent_mask, accelerations=accelerations if speed_up else None)
         check = _collision_check(
             agents,
             mask,
@@ -468,6 +479,7 @@ def guard_control(
             accelerations,
             config.crossing_gap_s,
             route=route,
+            speed_up=speed_up,
         )
         guarded, reason = _crossing_guard(control, check, crossing, actuation)
     if reason is None and config.road_half_width_m is not None and lanes is not None:
@@ -528,18 +540,23 @@ def leaders(agents: np.ndarray, agent_mask: np.ndarray, lateral_m: float) -> np.
     )
 
 
-def crossers(agents: np.ndarray, agent_mask: np.ndarray, min_speed: float = 0.5) -> np.ndarray:
+def crossers(
+    agents: np.ndarray,
+    agent_mask: np.ndarray,
+    min_speed: float = 0.5,
+    accelerations: np.ndarray | None = None,
+) -> np.ndarray:
     """Return the mask of the moving agents whose heading crosses the ego's (ego-frame tokens).
 
-    Moving at ``min_speed`` [m/s] or faster, heading more than 45 degrees away from the ego's
-    heading (crossing traffic, a ring's traffic at an entry, oncoming traffic).
+    Moving at ``min_speed`` [m/s] or faster (or, with ``accelerations`` (K,) [m/s^2], speeding
+    up from below it), heading more than 45 degrees away from the ego's heading (crossing
+    traffic, a ring's traffic at an entry, oncoming traffic).
     """
     tokens = np.asarray(agents, dtype=float)
-    return (
-        np.asarray(agent_mask, dtype=bool)
-        & (np.hypot(tokens[:, _VX], tokens[:, _VY]) >= min_speed)
-        & (tokens[:, _COS] < math.cos(math.pi / 4))
-    )
+    moving = np.hypot(tokens[:, _VX], tokens[:, _VY]) >= min_speed
+    if accelerations is not None:
+        moving |= np.asarray(accelerations, dtype=float) > 0
+    return np.asarray(agent_mask, dtype=bool) & moving & (tokens[:, _COS] < math.cos(math.pi / 4))
 
 
 def _crossing_guard(
@@ -704,6 +721,7 @@ def _collision_check(
     gap_s: float = 0.0,
     headway_m: float = 0.0,
     route: np.ndarray | None = None,
+    speed_up: bool = False,
 ):
     """Return ``check(control, actuation, brake_after=None, gap=True)``, or ``None``.
 
@@ -714,7 +732,9 @@ def _collision_check(
     with ``config.agent_braking``. With ``gap_s`` each agent's box reaches forward by its
     observed speed times ``gap_s``, and backward by ``headway_m`` (``gap=False``: against the
     boxes alone, on the same forecast). With ``route`` the ego drives the rollout's speeds
-    along the route (:func:`along_route`). ``None`` when no agent is within reach.
+    along the route (:func:`along_route`). With ``speed_up`` (and ``config.agent_braking``,
+    the lane forecast) agents that sped up speed up on along their lanes to the lanes' limits
+    (:func:`planner.token_forecast.lane_following`). ``None`` when no agent is within reach.
     """
     plain_agents = np.asarray(agents, dtype=float)
     agents, shift = plain_agents, None
@@ -724,19 +744,33 @@ def _collision_check(
         agents[:, _LEN] += ahead + headway_m
         # the box grows forward by ``ahead`` and backward by ``headway_m``: its centre moves
         shift = 0.5 * (ahead - headway_m)
-    mask = reachable(agents, agent_mask, speed, model.params, config)
-    if not mask.any():
-        return None
     braking = None
     if config.agent_braking and accelerations is not None:
-        braking = np.minimum(np.asarray(accelerations, dtype=float), 0.0)
-        if braking.shape != mask.shape or not np.isfinite(braking).all():
-            raise ValueError(f"accelerations must be {mask.shape} finite values, got {braking!r}")
+        braking = np.asarray(accelerations, dtype=float)
+        if braking.shape != (len(plain_agents),) or not np.isfinite(braking).all():
+            raise ValueError(
+                f"accelerations must be {(len(plain_agents),)} finite values, got {braking!r}"
+            )
+        speed_up = speed_up and config.forecast == "lane"
+        if not speed_up:
+            braking = np.minimum(braking, 0.0)
+    rising = braking if speed_up and braking is not None else None
+    mask = reachable(agents, agent_mask, speed, model.params, config, rising)
+    if not mask.any():
+        return None
     paths = None
     if config.forecast == "lane":
         if lanes is None:
             raise ValueError("the lane-following forecast needs the observation's lanes")
-        paths = lane_following(agents, mask, *lanes, config.steps, config.dt, accelerations=braking)
+        paths = lane_following(
+            agents,
+            mask,
+            *lanes,
+            config.steps,
+            config.dt,
+            accelerations=braking,
+            speed_up=rising is not None,
+        )
     elif braking is not None or shift is not None:
         paths = constant_velocity(agents, config.steps, config.dt, braking)
     plain = (plain_agents, mask, paths)
@@ -744,7 +778,7 @@ def _collision_check(
         # the agents the plain boxes can reach are among those the lengthened ones can
         plain = (
             plain_agents,
-            reachable(plain_agents, agent_mask, speed, model.params, config),
+            reachable(plain_agents, agent_mask, speed, model.params, config, rising),
             paths,
         )
         paths = AgentPaths(

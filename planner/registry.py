@@ -273,6 +273,11 @@ VARIANT_KEYS: dict[str, VariantKey] = {
         _guard_field("crossing_hard_stop", "the crossing check is the guard's, which is off"),
         "the crossing check judges the stop with the emergency brake's deceleration: on or off",
     ),
+    "crossing_speedup": VariantKey(
+        _on_off,
+        _guard_field("crossing_speed_up", "the crossing check is the guard's, which is off"),
+        "the crossing check forecasts a car seen speeding up to speed up on: on or off",
+    ),
     "crossing_margin": VariantKey(
         float,
         _guard_field("crossing_margin_m", "the crossing check is the guard's, which is off"),

@@ -14,7 +14,9 @@ forecasts over its short horizon:
 
 Both take an agent's acceleration along its path where one is given (from two observations,
 :func:`observed_accelerations`; the tokens carry none): its speed then changes at that rate, and
-an agent that brakes stops rather than going backwards.
+an agent that brakes stops rather than going backwards. The lane forecast can also let an agent
+that speeds up do so only up to its lane's speed limit (``speed_up``): a car pulling away from
+a stop line.
 """
 
 from __future__ import annotations
@@ -32,7 +34,9 @@ FORECASTS = ("cv", "lane")
 _X, _Y, _COS, _SIN, _VX, _VY = (
     AGENT_FEATURES.index(name) for name in ("x", "y", "cos_yaw", "sin_yaw", "vx", "vy")
 )
-_LX, _LY, _LCOS, _LSIN = (LANE_FEATURES.index(name) for name in ("x", "y", "cos_yaw", "sin_yaw"))
+_LX, _LY, _LCOS, _LSIN, _LIMIT = (
+    LANE_FEATURES.index(name) for name in ("x", "y", "cos_yaw", "sin_yaw", "speed_limit")
+)
 
 
 @dataclass(frozen=True)
@@ -52,10 +56,17 @@ class AgentPaths:
     sin: np.ndarray
 
 
-def travelled(speed: np.ndarray, accel: np.ndarray | None, t: np.ndarray) -> np.ndarray:
+def travelled(
+    speed: np.ndarray,
+    accel: np.ndarray | None,
+    t: np.ndarray,
+    top_speed: np.ndarray | None = None,
+) -> np.ndarray:
     """Return the distance along the path at times ``t`` (T,) of agents ``(K,)``: shape (T, K).
 
     Speed changes at ``accel`` (``None``: constant speed); a braking agent stops at zero speed.
+    With ``top_speed`` (K,), an agent that speeds up stops speeding up there (one already at or
+    above it keeps its speed); without, it speeds up for the whole of ``t``.
     """
     speed = np.asarray(speed, dtype=float)
     t = np.asarray(t, dtype=float)[:, None]
@@ -63,18 +74,30 @@ def travelled(speed: np.ndarray, accel: np.ndarray | None, t: np.ndarray) -> np.
         return t * speed[None, :]
     accel = np.asarray(accel, dtype=float)
     slowing = accel * speed < 0
-    stop = np.where(slowing, -speed / np.where(slowing, accel, 1.0), np.inf)
-    t_moving = np.minimum(t, stop[None, :])
-    return speed[None, :] * t_moving + 0.5 * accel[None, :] * t_moving**2
+    end = np.where(slowing, -speed / np.where(slowing, accel, 1.0), np.inf)
+    end_speed = np.zeros_like(speed)
+    if top_speed is not None:
+        top = np.maximum(np.asarray(top_speed, dtype=float), speed)
+        rising = accel > 0
+        end = np.where(rising, (top - speed) / np.where(rising, accel, 1.0), end)
+        end_speed = np.where(rising, top, end_speed)
+    t_changing = np.minimum(t, end[None, :])
+    changing = speed[None, :] * t_changing + 0.5 * accel[None, :] * t_changing**2
+    return changing + end_speed[None, :] * (t - t_changing)
 
 
 def constant_velocity(
-    agents: np.ndarray, steps: int, dt: float, accelerations: np.ndarray | None = None
+    agents: np.ndarray,
+    steps: int,
+    dt: float,
+    accelerations: np.ndarray | None = None,
+    top_speed: np.ndarray | None = None,
 ) -> AgentPaths:
     """Return the straight-line forecast of agent tokens ``(K, F)`` over ``steps`` of ``dt``.
 
     With ``accelerations`` (K,), along their heading [m/s^2], each speed changes at that rate
-    (:func:`travelled`); without, the observed velocity is kept.
+    (:func:`travelled`, up to ``top_speed`` (K,) where given); without, the observed velocity
+    is kept.
     """
     tokens = np.asarray(agents, dtype=float)
     t = dt * np.arange(1, steps + 1)
@@ -83,7 +106,7 @@ def constant_velocity(
     else:
         heading = tokens[:, [_COS, _SIN]]
         speed = (tokens[:, [_VX, _VY]] * heading).sum(-1)
-        s = travelled(speed, accelerations, t)
+        s = travelled(speed, accelerations, t, top_speed)
         centers = tokens[None, :, [_X, _Y]] + s[..., None] * heading[None]
     cos = np.broadcast_to(tokens[:, _COS], (steps, tokens.shape[0])).copy()
     sin = np.broadcast_to(tokens[:, _SIN], (steps, tokens.shape[0])).copy()
@@ -143,6 +166,7 @@ def lane_following(
     match_heading: float = np.deg2rad(30.0),
     min_speed: float = 0.5,
     accelerations: np.ndarray | None = None,
+    speed_up: bool = False,
 ) -> AgentPaths:
     """Return the lane-following forecast (module docstring) of the observed agents.
 
@@ -163,28 +187,43 @@ def lane_following(
     match_heading : float
         Largest heading difference of that match [rad].
     min_speed : float
-        Slower agents keep the straight-line forecast [m/s].
+        Slower agents keep the straight-line forecast [m/s], unless ``speed_up`` and their
+        acceleration is positive (a car pulling away from a stop line).
     accelerations : ndarray, shape (K,), optional
         Along each agent's path [m/s^2] (:func:`travelled`); constant speeds without.
+    speed_up : bool
+        An agent that speeds up (a positive acceleration) does so up to the speed limit of the
+        nearest lane point it heads along (however far: a car at a stop line may stand before
+        the first point of its lane's token), or its own speed if faster; with no such point it
+        keeps its speed. Off: accelerations are applied as given, without a limit.
 
     Returns
     -------
     AgentPaths
     """
     tokens = np.asarray(agents, dtype=float)
-    paths = constant_velocity(tokens, steps, dt, accelerations)
+    speed = np.hypot(tokens[:, _VX], tokens[:, _VY])
+    accel = None if accelerations is None else np.asarray(accelerations, dtype=float)
+    top = speed.copy() if speed_up and accel is not None else None
     points = np.asarray(lanes, dtype=float)
     valid_points = np.asarray(lane_mask, dtype=bool)
     if not valid_points.any():
-        return paths
-    speed = np.hypot(tokens[:, _VX], tokens[:, _VY])
+        return constant_velocity(tokens, steps, dt, accel, top)
     t = dt * np.arange(1, steps + 1)
-    distance_along = travelled(speed, accelerations, t)  # (T, K)
     cos_match = np.cos(match_heading)
-    for k in np.flatnonzero(np.asarray(agent_mask, dtype=bool) & (speed >= min_speed)):
+    moving = speed >= min_speed
+    if top is not None:
+        moving |= accel > 0
+    matched = []
+    for k in np.flatnonzero(np.asarray(agent_mask, dtype=bool) & moving):
         offset = points[..., [_LX, _LY]] - tokens[k, [_X, _Y]]
         distance = np.hypot(offset[..., 0], offset[..., 1])
         aligned = points[..., _LCOS] * tokens[k, _COS] + points[..., _LSIN] * tokens[k, _SIN]
+        if top is not None and (valid_points & (aligned >= cos_match)).any():
+            # the speed limit of the nearest lane point the agent heads along, however far
+            nearest = np.argmin(np.where(valid_points & (aligned >= cos_match), distance, np.inf))
+            limit = float(points[..., _LIMIT].reshape(-1)[nearest])
+            top[k] = max(speed[k], limit) if limit > 0 else speed[k]
         candidates = valid_points & (distance <= match_distance) & (aligned >= cos_match)
         if not candidates.any():
             continue
@@ -196,6 +235,10 @@ def lane_following(
         line = points[lane][keep]
         if line.shape[0] < 2:
             continue
+        matched.append((k, line))
+    paths = constant_velocity(tokens, steps, dt, accel, top)
+    distance_along = travelled(speed, accel, t, top)  # (T, K)
+    for k, line in matched:
         xy = line[:, [_LX, _LY]]
         arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
         # the agent's signed lateral offset from the lane at the match, kept along the path

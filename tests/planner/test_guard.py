@@ -699,3 +699,39 @@ def test_the_crossing_check_can_judge_the_stop_with_the_emergency_brake():
     assert emergency_brake(control, car, mask, 10.0, hard, ACTUATION, BICYCLE) is not None
     with pytest.raises(ValueError, match="crossing_hard_stop"):
         GuardConfig(crossing_hard_stop=1)
+
+
+def test_the_crossing_check_sees_a_car_pulling_away_from_its_stop():
+    cruise = Control(0, 0.3, 0.0)
+    mask = np.array([True])
+    lanes, lane_mask = crossing_lane(20.0)
+    lanes[..., LANE_FEATURES.index("speed_limit")] = 10.0
+    speed_up = GuardConfig(crossing_brake_delay_s=0.0)
+    steady = dataclasses.replace(speed_up, crossing_speed_up=False)
+    # a car from the right standing 15 m from the ego's line (a priority car that waited for
+    # other traffic), seen pulling away at 5 m/s^2: to its lane's 10 m/s limit it is at the
+    # ego's line in about 2.4 s, when the ego at 8 m/s gets to x = 20; at its own speed, never
+    for speed in (0.0, 0.3):
+        car = agent_row(20.0, 15.0, vy=-speed, yaw=-math.pi / 2)[None]
+        scene = (car, mask, 8.0)
+        pulling = np.array([5.0])
+        control, reason = guard_control(
+            cruise, *scene, speed_up, ACTUATION, BICYCLE, (lanes, lane_mask), pulling
+        )
+        assert control == Control(1, 0.0, 0.0) and "crossing agent 0" in reason
+        assert guard_control(
+            cruise, *scene, steady, ACTUATION, BICYCLE, (lanes, lane_mask), pulling
+        ) == (cruise, None)
+        # standing still, or on a lane with no speed limit to speed up to: no reason to brake
+        assert guard_control(
+            cruise, *scene, speed_up, ACTUATION, BICYCLE, (lanes, lane_mask), np.zeros(1)
+        ) == (cruise, None)
+        no_limit = crossing_lane(20.0)
+        assert guard_control(cruise, *scene, speed_up, ACTUATION, BICYCLE, no_limit, pulling) == (
+            cruise,
+            None,
+        )
+    assert crossers(car, mask, accelerations=np.array([5.0])).tolist() == [True]
+    assert crossers(car, mask, accelerations=np.zeros(1)).tolist() == [False]
+    with pytest.raises(ValueError, match="crossing_speed_up"):
+        GuardConfig(crossing_speed_up="on")

@@ -52,6 +52,7 @@ def test_variant_settings_reach_the_planner():
     assert policy.config.guard.follow_headway_s == 0.0
     assert make_policy("hydranext@crossing_delay=0").config.guard.crossing_brake_delay_s == 0.0
     assert make_policy("hydranext@crossing_hard=on").config.guard.crossing_hard_stop
+    assert not make_policy("hydranext@crossing_speedup=off").config.guard.crossing_speed_up
     assert make_policy("hydranext@crossing_margin=1").config.guard.crossing_margin_m == 1.0
     assert make_policy("hydranext@road=2").config.guard.road_half_width_m == 2.0
     assert make_policy("hydranext@road=off").config.guard.road_half_width_m is None

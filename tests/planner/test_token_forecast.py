@@ -254,3 +254,48 @@ def test_the_guard_brakes_earlier_for_a_leader_seen_braking():
     )
     with pytest.raises(ValueError, match="accelerations"):
         guard_control(cruise, agents, mask, 25.0, cfg, ACT, BIKE, None, np.array([np.nan] * K))
+
+
+def _straight_lane(x0, limit, points=P, spacing=5.0):
+    """A polyline along +x from ``x0`` with the speed limit ``limit`` [m/s]."""
+    lane = np.zeros((points, len(LANE_FEATURES)))
+    lane[:, LANE_FEATURES.index("x")] = x0 + spacing * np.arange(points)
+    lane[:, LANE_FEATURES.index("cos_yaw")] = 1.0
+    lane[:, LANE_FEATURES.index("speed_limit")] = limit
+    return lane
+
+
+def test_travelled_stops_speeding_up_at_the_top_speed():
+    t = np.array([0.5, 1.0, 1.5, 2.0, 3.0])
+    got = travelled(np.array([1.0, 12.0, 6.0]), np.array([6.0, 2.0, -6.0]), t, np.full(3, 10.0))
+    # closed forms: from 1 m/s at 6 m/s^2 it reaches 10 m/s after 1.5 s and 8.25 m
+    expected = np.where(t <= 1.5, t + 3.0 * t**2, 8.25 + 10.0 * (t - 1.5))
+    np.testing.assert_allclose(got[:, 0], expected, atol=1e-12)
+    np.testing.assert_allclose(got[:, 1], 12.0 * t, atol=1e-12)  # above it already: kept
+    np.testing.assert_allclose(got[:, 2], np.where(t <= 1.0, 6.0 * t - 3.0 * t**2, 3.0), atol=1e-12)
+
+
+@pytest.mark.parametrize("x0", [-20.0, 5.0])
+def test_a_car_speeding_up_does_so_to_its_lanes_speed_limit(x0):
+    # on its lane (x0 = -20) or standing 5 m before the lane token's first point (beyond the
+    # match distance: a stop line): 1 m/s, speeding up at 6 m/s^2, the lane's limit 10 m/s
+    agents, mask, lanes, lane_mask = _scene(
+        [_agent(0.0, 0.0, 0.0, 1.0)], [_straight_lane(x0, 10.0)]
+    )
+    accel = np.array([6.0, 0.0, 0.0, 0.0])
+    t = 0.1 * np.arange(1, 31)
+    paths = lane_following(
+        agents, mask, lanes, lane_mask, 30, 0.1, accelerations=accel, speed_up=True
+    )
+    expected = np.where(t <= 1.5, t + 3.0 * t**2, 8.25 + 10.0 * (t - 1.5))
+    np.testing.assert_allclose(paths.centers[:, 0, 0], expected, atol=1e-9)
+    np.testing.assert_allclose(paths.centers[:, 0, 1], 0.0, atol=1e-9)
+    unlimited = lane_following(agents, mask, lanes, lane_mask, 30, 0.1, accelerations=accel)
+    np.testing.assert_allclose(unlimited.centers[:, 0, 0], t + 3.0 * t**2, atol=1e-9)
+    # only a lane heading the other way: nothing to speed up to, it keeps its speed
+    backwards = lanes.copy()
+    backwards[..., LANE_FEATURES.index("cos_yaw")] = -1.0
+    kept = lane_following(
+        agents, mask, backwards, lane_mask, 30, 0.1, accelerations=accel, speed_up=True
+    )
+    np.testing.assert_allclose(kept.centers[:, 0, 0], t, atol=1e-9)
