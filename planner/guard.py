@@ -62,350 +62,32 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
-from dynamics import ActuationMap, Control, KinematicBicycle, VehicleParams
-from dynamics.geometry import boxes_overlap
-from planner.token_forecast import FORECASTS, AgentPaths, constant_velocity, lane_following
+from dynamics import ActuationMap, Control, KinematicBicycle
+from planner.collision_check import (
+    collision_check,
+    escaped_hit,
+    hold_rollout,
+    on_lanes,
+)
+from planner.guard_config import ESCAPE_STEERS, GuardConfig
 from sim.observation import AGENT_FEATURES
 
-_X, _Y, _COS, _SIN, _VX, _VY, _LEN, _WID = (
-    AGENT_FEATURES.index(name)
-    for name in ("x", "y", "cos_yaw", "sin_yaw", "vx", "vy", "length", "width")
-)
+__all__ = [
+    "ESCAPE_STEERS",
+    "ROAD_STEER_CHANGES",
+    "GuardConfig",
+    "crossers",
+    "emergency_accel",
+    "emergency_brake",
+    "guard_control",
+    "leaders",
+]
 
-ESCAPE_STEERS = tuple(round(0.1 * k, 1) for k in range(-5, 6))
-"""The guard's default escape steers (``hydranext@escape=off`` drops them): -0.5 to 0.5 by 0.1,
-normalised (at most half the lateral acceleration the actuation map's full steer asks for)."""
-
-
-@dataclass(frozen=True)
-class GuardConfig:
-    """Settings of :func:`guard_control`.
-
-    Parameters
-    ----------
-    horizon_s : float
-        How long the control is held and the agents extrapolated [s].
-    dt : float
-        Rollout step [s] (the policy period).
-    margin_m : float
-        Added to the ego's half length and half width [m].
-    emergency_decel : float or None
-        Deceleration of the emergency brake [m/s^2] (:func:`emergency_brake`); the default is
-        highway-env's acceleration limit. ``None`` turns the emergency brake off.
-    emergency_horizon_s : float
-        How long the brakes are held when the emergency brake compares them [s].
-    forecast : {"cv", "lane"}
-        How the agents move over the horizon (:mod:`planner.token_forecast`): their observed
-        velocity, or along the observed lane they drive on.
-    escape_steers : tuple of float
-        Normalised steers in [-1, 1] the guard tries when braking does not escape a hit, the
-        closest to the held steer first (:data:`ESCAPE_STEERS`); empty: the guard only brakes.
-    lane_half_width_m : float
-        How far from the nearest observed lane centreline the ego's centre may be for an
-        escape steer to count as on the road [m].
-    brake_unavoidable : bool
-        When neither braking nor an escape steer avoids a hit, brake also if braking hits as
-        soon as holding does, provided what the brake hits is ahead of the ego (braking lowers
-        the impact speed there; from behind it would raise it). Off: brake only when braking
-        hits later (the guard then released the brake just before an unavoidable impact).
-    follow_horizon_s : float or None
-        How long the control is held against the leaders alone, when the check of
-        ``horizon_s`` leaves it unchanged [s] (3 s: chosen on the validation seeds of the
-        dense highway, where it took 60 % success to 90 %); ``None``: no such check.
-    follow_lateral_m : float
-        How far from the ego's heading line (ego frame, ``|y|``) an agent ahead may be to count
-        as a leader [m]; a leader also heads within 45 degrees of the ego.
-    agent_braking : bool
-        Forecast an agent that slowed since the previous observation as braking on at that
-        rate, to a stop (the caller passes the accelerations of
-        :func:`planner.token_forecast.observed_accelerations`; one that sped up keeps its
-        speed; chosen on the validation seeds: the dense highway 90 -> 95 %, the suite 91.7 ->
-        95.0 %). Off: every agent keeps its observed speed.
-    follow_headway_s : float
-        The time headway the leaders' check keeps behind each leader: the leaders' boxes are
-        lengthened backward by the ego's speed times this [s], so that holding a control that
-        closes in to within that headway counts as reaching the leader (0: their boxes alone).
-    crossing_horizon_s : float or None
-        How long the control is held against the crossing agents alone (moving, heading more
-        than 45 degrees away from the ego's heading: crossing, entering a ring ahead of it, or
-        oncoming), when the checks above leave it unchanged [s] (3 s, with road keeping:
-        chosen on the junctions' validation seeds, 82.5 -> 90.0 % success, no failure to yield
-        left at the yield junction); ``None``: no such check.
-    crossing_gap_s : float
-        The time gap the crossing check keeps in front of each crossing agent: its box is
-        lengthened forward by its speed times this [s], so the ego may not pass through where
-        the agent will be within that time (a post-encroachment time).
-    crossing_forecast : {"cv", "lane"}
-        How the crossing agents move in that check (:mod:`planner.token_forecast`); ``"cv"``
-        where the caller passes no lanes.
-    crossing_brake_delay_s : float
-        The crossing check brakes only when holding the control this much longer [s] and
-        braking then would no longer stop short of the crossing agent's way: far from the
-        crossing it does not brake for a car that will have passed (0: brake as soon as
-        holding the control reaches a way that braking now stays clear of).
-    crossing_margin_m : float or None
-        The margin the crossing check adds to the ego's half length and half width [m], so
-        that the ego stops that far clear of a crossing car's path; ``None``: ``margin_m``.
-    crossing_speed_up : bool
-        In the crossing check, an agent that sped up since the previous observation (with
-        ``agent_braking``'s accelerations and the lane forecast) is forecast to speed up on at
-        that rate along its lane, to the lane's speed limit, and one pulling away from a stop
-        counts as crossing: a priority car that waited for other traffic and moves off. Off:
-        it keeps its observed speed.
-    crossing_hard_stop : bool
-        Whether the crossing check asks if a brake at ``emergency_decel`` (rather than the
-        actuation map's) still stops the ego clear of a crossing car before it gives up
-        braking.
-    road_half_width_m : float or None
-        Road keeping: when the ego's centre is within this of an observed lane centreline [m]
-        and holding the control for ``horizon_s`` takes it farther from all of them, the
-        smallest steer change that keeps it on them (and hits nobody) replaces the steer (2 m:
-        highway-env's lanes are 4 m wide; chosen with the crossing check, it took the
-        roundabout entry's off-road stretches from 2 to 0 in 40 validation episodes);
-        ``None``: no such rule.
-
-    Raises
-    ------
-    ValueError
-        For a non-positive horizon or step, a step longer than a horizon, a negative margin or
-        a non-positive emergency deceleration; the message names the value.
-    """
-
-    horizon_s: float = 1.0
-    dt: float = 0.1
-    margin_m: float = 0.2
-    emergency_decel: float | None = 5.0
-    emergency_horizon_s: float = 3.0
-    forecast: str = "cv"
-    escape_steers: tuple[float, ...] = ESCAPE_STEERS
-    lane_half_width_m: float = 2.5
-    brake_unavoidable: bool = True
-    follow_horizon_s: float | None = 3.0
-    follow_lateral_m: float = 2.0
-    agent_braking: bool = True
-    follow_headway_s: float = 0.0
-    crossing_horizon_s: float | None = 3.0
-    crossing_gap_s: float = 1.0
-    crossing_forecast: str = "lane"
-    crossing_brake_delay_s: float = 0.5
-    crossing_margin_m: float | None = None
-    crossing_hard_stop: bool = False
-    crossing_speed_up: bool = True
-    road_half_width_m: float | None = 2.0
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.agent_braking, bool):
-            raise ValueError(f"agent_braking must be a bool, got {self.agent_braking!r}")
-        for name in ("crossing_hard_stop", "crossing_speed_up", "brake_unavoidable"):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"{name} must be a bool, got {getattr(self, name)!r}")
-        for name in ("forecast", "crossing_forecast"):
-            if getattr(self, name) not in FORECASTS:
-                raise ValueError(f"{name} must be one of {FORECASTS}, got {getattr(self, name)!r}")
-        steers = tuple(self.escape_steers)
-        for value in steers:
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ValueError(f"escape_steers must hold numbers, got {value!r}")
-            if not (np.isfinite(value) and -1 <= value <= 1):
-                raise ValueError(f"escape_steers must lie in [-1, 1], got {value!r}")
-        object.__setattr__(self, "escape_steers", steers)
-        _check_number("emergency_decel", self.emergency_decel, optional=True, positive=True)
-        for name in ("follow_horizon_s", "crossing_horizon_s"):
-            value = getattr(self, name)
-            _check_number(name, value, optional=True, positive=True)
-            if value is not None and self.dt > value:
-                raise ValueError(f"dt ({self.dt}) must not exceed {name} ({value})")
-        _check_number("crossing_margin_m", self.crossing_margin_m, optional=True, positive=False)
-        _check_number("road_half_width_m", self.road_half_width_m, optional=True, positive=True)
-        for name in ("crossing_gap_s", "follow_headway_s", "crossing_brake_delay_s"):
-            _check_number(name, getattr(self, name), optional=False, positive=False)
-        names = ("horizon_s", "dt", "margin_m", "emergency_horizon_s", "lane_half_width_m")
-        for name in (*names, "follow_lateral_m"):
-            _check_number(name, getattr(self, name), optional=False, positive=name != "margin_m")
-        for name in ("horizon_s", "emergency_horizon_s"):
-            if self.dt > getattr(self, name):
-                raise ValueError(f"dt ({self.dt}) must not exceed {name} ({getattr(self, name)})")
-
-    @property
-    def steps(self) -> int:
-        """Rollout steps."""
-        return max(1, round(self.horizon_s / self.dt))
-
-
-def _check_number(name: str, value: object, *, optional: bool, positive: bool) -> None:
-    """Raise a ``ValueError`` naming ``name`` unless ``value`` is a finite number (or None).
-
-    ``positive``: it must be above zero, else at least zero.
-    """
-    if value is None and optional:
-        return
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        kind = "a number or None" if optional else "a number"
-        raise ValueError(f"{name} must be {kind}, got {value!r}")
-    if positive and not (np.isfinite(value) and value > 0):
-        raise ValueError(f"{name} must be positive and finite, got {value!r}")
-    if not positive and not (np.isfinite(value) and value >= 0):
-        raise ValueError(f"{name} must be finite and non-negative, got {value!r}")
-
-
-def first_collision(
-    ego_states: np.ndarray,
-    agents: np.ndarray,
-    agent_mask: np.ndarray,
-    params: VehicleParams,
-    config: GuardConfig,
-    paths: AgentPaths | None = None,
-) -> tuple[int | None, int | None]:
-    """Return the first rollout step at which the ego's box overlaps an agent's, and the agent.
-
-    Parameters
-    ----------
-    ego_states : ndarray, shape (T+1, 4)
-        Ego-frame ``[x, y, yaw, v]`` from t = 0 (step 0 is not checked).
-    agents : ndarray, shape (K, F)
-        Agent tokens (:data:`sim.observation.AGENT_FEATURES`), ego frame at t = 0.
-    agent_mask : ndarray of bool, shape (K,)
-    params : dynamics.VehicleParams
-        The ego's size.
-    config : GuardConfig
-    paths : AgentPaths, optional
-        The agents' forecast poses for at least the rollout's steps (all K rows); their
-        observed velocity otherwise.
-
-    Returns
-    -------
-    (int or None, int or None)
-        The step (1 .. T) and the agent's row, or ``(None, None)``.
-    """
-    valid = np.asarray(agent_mask, dtype=bool)
-    tokens = np.asarray(agents, dtype=float)[valid]
-    rows = np.flatnonzero(valid)
-    if tokens.size == 0:
-        return None, None
-    steps = ego_states.shape[0] - 1
-    if paths is None:
-        paths = constant_velocity(np.asarray(agents, dtype=float), steps, config.dt)
-    centers = paths.centers[:steps, valid]
-    agent_cos, agent_sin = paths.cos[:steps, valid], paths.sin[:steps, valid]
-    half_b = 0.5 * tokens[:, [_LEN, _WID]]
-    ego = ego_states[1:]
-    half_a = np.array([0.5 * params.length + config.margin_m, 0.5 * params.width + config.margin_m])
-    # only pairs whose circumscribed circles meet can overlap: the SAT runs on those alone
-    gap = centers - ego[:, None, :2]
-    reach = np.hypot(*half_a) + np.hypot(half_b[:, 0], half_b[:, 1])
-    steps_k, agents_k = np.nonzero((gap * gap).sum(-1) <= reach * reach)  # time-major order
-    if steps_k.size == 0:
-        return None, None
-    d = gap[steps_k, agents_k]
-    yaw = ego[steps_k, 2]
-    hit = boxes_overlap(
-        d[:, 0],
-        d[:, 1],
-        np.cos(yaw),
-        np.sin(yaw),
-        half_a[0],
-        half_a[1],
-        agent_cos[steps_k, agents_k],
-        agent_sin[steps_k, agents_k],
-        half_b[agents_k, 0],
-        half_b[agents_k, 1],
-    )
-    if not hit.any():
-        return None, None
-    first = int(np.flatnonzero(hit)[0])
-    return int(steps_k[first]) + 1, int(rows[agents_k[first]])
-
-
-def reachable(
-    agents: np.ndarray,
-    agent_mask: np.ndarray,
-    speed: float,
-    params: VehicleParams,
-    config: GuardConfig,
-    accelerations: np.ndarray | None = None,
-) -> np.ndarray:
-    """Return the mask of agents the ego could touch within the horizon (a cheap bound).
-
-    An agent is dropped when its distance exceeds what both can cover in ``horizon_s`` (the
-    ego at most at ``speed + max_accel * horizon_s``, an agent at its speed, or speeding up at
-    its positive ``accelerations`` (K,) where given) plus both half diagonals and the margin.
-    """
-    tokens = np.asarray(agents, dtype=float)
-    mask = np.asarray(agent_mask, dtype=bool).copy()
-    horizon = config.steps * config.dt
-    ego_reach = (abs(speed) + params.max_accel * horizon) * horizon
-    ego_half = np.hypot(0.5 * params.length, 0.5 * params.width) + config.margin_m
-    agent_reach = np.hypot(tokens[:, _VX], tokens[:, _VY]) * horizon
-    if accelerations is not None:
-        agent_reach += 0.5 * np.maximum(np.asarray(accelerations, dtype=float), 0.0) * horizon**2
-    agent_half = 0.5 * np.hypot(tokens[:, _LEN], tokens[:, _WID])
-    distance = np.hypot(tokens[:, _X], tokens[:, _Y])
-    return mask & (distance <= ego_reach + agent_reach + ego_half + agent_half)
-
-
-def hold_rollout(
-    control: Control,
-    speed: float,
-    steps: int,
-    actuation: ActuationMap,
-    model: KinematicBicycle,
-    dt: float = 0.1,
-    brake_after: int | None = None,
-) -> np.ndarray:
-    """Roll one control tuple held for ``steps`` from the ego-frame origin, in plain floats.
-
-    With ``brake_after`` the control's throttle gives way to a full brake (the same steer)
-    from that step on.
-
-    The same arithmetic as :func:`planner.refinement.rollout_batch` (the actuation map per
-    step, the bicycle's Euler step; tests check equality), without numpy's per-call overhead on
-    a batch of one: about a tenth of the time.
-
-    Returns
-    -------
-    ndarray, shape (steps + 1, 4)
-        Ego-frame ``[x, y, yaw, v]`` from t = 0.
-    """
-    if model.integrator != "euler":
-        raise ValueError(f"hold_rollout integrates with Euler, the model uses {model.integrator!r}")
-    a, p = actuation, model.params
-    braking = control.brake > 0.5
-    drive = control.throttle * a.max_throttle_accel
-    limit = a.vehicle.max_accel
-    x = y = yaw = 0.0
-    v = float(speed)
-    out = np.empty((steps + 1, 4))
-    out[0] = (x, y, yaw, v)
-    for k in range(steps):
-        fade = min(max(v / a.stop_speed, -1.0), 1.0)
-        if brake_after is not None and k >= brake_after:
-            braking = True
-        if braking:
-            accel = -a.brake_decel * fade
-        else:
-            accel = drive - (a.rolling_decel * fade + a.drag_coeff * v * abs(v))
-        accel = min(max(accel, -limit), limit)
-        wheel = control.steer * min(
-            a.vehicle.max_wheel_angle, math.atan2(a.lateral_accel_ref * a.vehicle.wheelbase, v * v)
-        )
-        if v > p.max_speed:
-            accel = min(accel, p.max_speed - v)
-        elif v < p.min_speed:
-            accel = max(accel, p.min_speed - v)
-        beta = math.atan(p.lr_ratio * math.tan(wheel))
-        heading = yaw + beta
-        x, y, yaw, v = (
-            x + dt * v * math.cos(heading),
-            y + dt * v * math.sin(heading),
-            yaw + dt * v * math.sin(beta) / p.rear_to_cg,
-            v + dt * accel,
-        )
-        out[k + 1] = (x, y, yaw, v)
-    return out
+_X, _Y, _COS = (AGENT_FEATURES.index(name) for name in ("x", "y", "cos_yaw"))
+_VX, _VY = (AGENT_FEATURES.index(name) for name in ("vx", "vy"))
 
 
 def guard_control(
@@ -441,23 +123,23 @@ def guard_control(
         ``config.agent_braking``.
     route : ndarray, shape (R, 2), optional
         The observation's route points ahead (ego frame), for the crossing check: there the
-        ego drives the held control's speeds along the route (:func:`along_route`), since the
-        steer of the moment is no forecast of a turn across a junction; without a route, the
-        held control's own path.
+        ego drives the held control's speeds along the route
+        (:func:`planner.collision_check.along_route`), since the steer of the moment is no
+        forecast of a turn across a junction; without a route, the held control's own path.
 
     Returns
     -------
     (Control, str or None)
         The control (the planner's when nothing is in the way) and the guard's reason.
     """
-    near = _collision_check(agents, agent_mask, speed, config, model, lanes, accelerations)
+    near = collision_check(agents, agent_mask, speed, config, model, lanes, accelerations)
     guarded, reason = _near_guard(control, near, agents, config, actuation, lanes)
     longer = reason is None and not control.brake
     if longer and config.follow_horizon_s is not None:
         follow = dataclasses.replace(config, horizon_s=config.follow_horizon_s)
         mask = leaders(agents, agent_mask, config.follow_lateral_m)
         headway = config.follow_headway_s * max(float(speed), 0.0)
-        check = _collision_check(
+        check = collision_check(
             agents, mask, speed, follow, model, lanes, accelerations, headway_m=headway
         )
         guarded, reason = _follow_guard(control, check, follow, actuation)
@@ -469,7 +151,7 @@ def guard_control(
         )
         speed_up = crossing.crossing_speed_up and forecast == "lane"
         mask = crossers(agents, agent_mask, accelerations=accelerations if speed_up else None)
-        check = _collision_check(
+        check = collision_check(
             agents,
             mask,
             speed,
@@ -649,198 +331,6 @@ def _near_guard(
     return control, None
 
 
-def on_lanes(
-    states: np.ndarray, lanes: np.ndarray, lane_mask: np.ndarray, half_width: float
-) -> bool:
-    """Return whether every rollout position lies within ``half_width`` of an observed lane.
-
-    Parameters
-    ----------
-    states : ndarray, shape (T+1, >= 2)
-        Ego-frame positions first.
-    lanes : ndarray, shape (M, P, F)
-        Lane polyline tokens (:data:`sim.observation.LANE_FEATURES`), points in driving order.
-    lane_mask : ndarray of bool, shape (M, P)
-    half_width : float
-        Largest distance from a lane's centreline [m].
-    """
-    points = np.asarray(lanes, dtype=float)[..., :2]
-    valid = np.asarray(lane_mask, dtype=bool)
-    segment = valid[:, :-1] & valid[:, 1:]
-    if not segment.any():
-        return False
-    start, end = points[:, :-1][segment], points[:, 1:][segment]  # (S, 2)
-    direction = end - start
-    length2 = np.maximum((direction * direction).sum(-1), 1e-9)
-    xy = np.asarray(states, dtype=float)[:, None, :2]  # (T+1, 1, 2)
-    along = np.clip(((xy - start) * direction).sum(-1) / length2, 0.0, 1.0)
-    nearest = start + along[..., None] * direction
-    distance = np.sqrt(((xy - nearest) ** 2).sum(-1)).min(axis=1)
-    return bool((distance <= half_width).all())
-
-
-def _escaped_hit(
-    held: Control,
-    alternative: Control,
-    held_map: ActuationMap,
-    alternative_map: ActuationMap,
-    agents: np.ndarray,
-    agent_mask: np.ndarray,
-    speed: float,
-    config: GuardConfig,
-    model: KinematicBicycle,
-    lanes: tuple[np.ndarray, np.ndarray] | None = None,
-    accelerations: np.ndarray | None = None,
-) -> tuple[int, int] | None:
-    """Return ``(step, agent)`` of the hit of holding ``held`` when ``alternative`` avoids it.
-
-    Both are held for ``config.steps`` through their actuation maps, against the agents as
-    ``config.forecast`` moves them; ``None`` when ``held`` hits nobody, or ``alternative``
-    hits someone as soon or sooner.
-    """
-    check = _collision_check(agents, agent_mask, speed, config, model, lanes, accelerations)
-    if check is None:
-        return None
-    _, hit, agent = check(held, held_map)
-    if hit is None:
-        return None
-    _, hit_alternative, _ = check(alternative, alternative_map)
-    if hit_alternative is not None and hit_alternative <= hit:
-        return None
-    return hit, agent
-
-
-def _collision_check(
-    agents: np.ndarray,
-    agent_mask: np.ndarray,
-    speed: float,
-    config: GuardConfig,
-    model: KinematicBicycle,
-    lanes: tuple[np.ndarray, np.ndarray] | None,
-    accelerations: np.ndarray | None = None,
-    gap_s: float = 0.0,
-    headway_m: float = 0.0,
-    route: np.ndarray | None = None,
-    speed_up: bool = False,
-):
-    """Return ``check(control, actuation, brake_after=None, gap=True)``, or ``None``.
-
-    ``check`` holds the control for ``config.steps`` (:func:`hold_rollout`, braking from
-    ``brake_after`` on if given) and returns ``(states, step, agent)``: the rollout with its
-    first collision (:func:`first_collision`) against the agents the ego can reach, moved as
-    ``config.forecast`` says (forecast once, shared by every call), braking agents braking on
-    with ``config.agent_braking``. With ``gap_s`` each agent's box reaches forward by its
-    observed speed times ``gap_s``, and backward by ``headway_m`` (``gap=False``: against the
-    boxes alone, on the same forecast). With ``route`` the ego drives the rollout's speeds
-    along the route (:func:`along_route`). With ``speed_up`` (and ``config.agent_braking``,
-    the lane forecast) agents that sped up speed up on along their lanes to the lanes' limits
-    (:func:`planner.token_forecast.lane_following`). ``None`` when no agent is within reach.
-    """
-    plain_agents = np.asarray(agents, dtype=float)
-    agents, shift = plain_agents, None
-    if gap_s > 0 or headway_m > 0:
-        agents = plain_agents.copy()
-        ahead = gap_s * np.hypot(agents[:, _VX], agents[:, _VY])
-        agents[:, _LEN] += ahead + headway_m
-        # the box grows forward by ``ahead`` and backward by ``headway_m``: its centre moves
-        shift = 0.5 * (ahead - headway_m)
-    braking = None
-    if config.agent_braking and accelerations is not None:
-        braking = np.asarray(accelerations, dtype=float)
-        if braking.shape != (len(plain_agents),) or not np.isfinite(braking).all():
-            raise ValueError(
-                f"accelerations must be {(len(plain_agents),)} finite values, got {braking!r}"
-            )
-        speed_up = speed_up and config.forecast == "lane"
-        if not speed_up:
-            braking = np.minimum(braking, 0.0)
-    rising = braking if speed_up and braking is not None else None
-    mask = reachable(agents, agent_mask, speed, model.params, config, rising)
-    if not mask.any():
-        return None
-    paths = None
-    if config.forecast == "lane":
-        if lanes is None:
-            raise ValueError("the lane-following forecast needs the observation's lanes")
-        paths = lane_following(
-            agents,
-            mask,
-            *lanes,
-            config.steps,
-            config.dt,
-            accelerations=braking,
-            speed_up=rising is not None,
-        )
-    elif braking is not None or shift is not None:
-        paths = constant_velocity(agents, config.steps, config.dt, braking)
-    plain = (plain_agents, mask, paths)
-    if shift is not None:
-        # the agents the plain boxes can reach are among those the lengthened ones can
-        plain = (
-            plain_agents,
-            reachable(plain_agents, agent_mask, speed, model.params, config, rising),
-            paths,
-        )
-        paths = AgentPaths(
-            paths.centers + shift[None, :, None] * np.stack([paths.cos, paths.sin], axis=-1),
-            paths.cos,
-            paths.sin,
-        )
-    lengthened = (agents, mask, paths)
-
-    def check(
-        control: Control, actuation: ActuationMap, brake_after: int | None = None, gap: bool = True
-    ):
-        states = hold_rollout(
-            control, speed, config.steps, actuation, model, config.dt, brake_after
-        )
-        if route is not None:
-            states = along_route(states, route)
-        tokens, valid, forecast = lengthened if gap else plain
-        return (states, *first_collision(states, tokens, valid, model.params, config, forecast))
-
-    return check
-
-
-def along_route(states: np.ndarray, route: np.ndarray) -> np.ndarray:
-    """Return the rollout ``states`` moved onto the route: the same distances, along the route.
-
-    Parameters
-    ----------
-    states : ndarray, shape (T+1, 4)
-        Ego-frame ``[x, y, yaw, v]`` from the origin (:func:`hold_rollout`).
-    route : ndarray, shape (R, 2)
-        Route points ahead of the ego (ego frame, in driving order); the path runs from the
-        ego's position through them, and on straight past the last.
-
-    Returns
-    -------
-    ndarray, shape (T+1, 4)
-        Positions and headings along that path at each step's distance driven; speeds kept.
-    """
-    points = np.asarray(route, dtype=float)
-    if points.ndim != 2 or points.shape[1] != 2 or not np.isfinite(points).all():
-        raise ValueError(f"route must be (R, 2) finite points, got shape {points.shape}")
-    path = np.vstack([np.zeros((1, 2)), points])
-    step = np.hypot(*np.diff(path, axis=0).T)
-    path = path[np.concatenate([[True], step > 1e-6])]
-    out = np.array(states, dtype=float, copy=True)
-    if len(path) < 2:
-        return out
-    arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
-    driven = np.concatenate(
-        [[0.0], np.cumsum(np.hypot(*np.diff(out[:, :2], axis=0).T) * np.sign(out[1:, 3]))]
-    )
-    driven = np.maximum(driven, 0.0)
-    segment = np.clip(np.searchsorted(arc, driven, side="right") - 1, 0, len(arc) - 2)
-    heading = np.arctan2(*(path[segment + 1] - path[segment]).T[::-1])
-    along = driven - arc[segment]
-    out[:, 0] = path[segment, 0] + along * np.cos(heading)
-    out[:, 1] = path[segment, 1] + along * np.sin(heading)
-    out[:, 2] = heading
-    return out
-
-
 def emergency_brake(
     control: Control,
     agents: np.ndarray,
@@ -883,7 +373,7 @@ def emergency_brake(
     long = dataclasses.replace(config, horizon_s=config.emergency_horizon_s)
     brake = Control(1, 0.0, control.steer)
     hard = dataclasses.replace(actuation, brake_decel=config.emergency_decel)
-    found = _escaped_hit(
+    found = escaped_hit(
         brake, brake, actuation, hard, agents, agent_mask, speed, long, model, lanes, accelerations
     )
     if found is None:

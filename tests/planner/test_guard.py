@@ -1,4 +1,4 @@
-"""The collision guard (planner/guard.py): box overlap, first collision, when it brakes."""
+"""The collision guard (planner/guard.py, collision_check.py): overlap, first hit, braking."""
 
 from __future__ import annotations
 
@@ -10,18 +10,15 @@ import pytest
 
 from dynamics import Control
 from dynamics.geometry import boxes_overlap
+from planner.collision_check import along_route, first_collision, hold_rollout, on_lanes
 from planner.guard import (
     ESCAPE_STEERS,
     GuardConfig,
-    along_route,
     crossers,
     emergency_accel,
     emergency_brake,
-    first_collision,
     guard_control,
-    hold_rollout,
     leaders,
-    on_lanes,
 )
 from planner.refinement import default_models
 from sim.observation import AGENT_FEATURES, LANE_FEATURES
@@ -173,7 +170,7 @@ def test_bad_guard_config_names_the_value(kwargs, named):
 
 
 def test_reachable_drops_only_agents_out_of_reach():
-    from planner.guard import reachable
+    from planner.collision_check import reachable
 
     cfg = GuardConfig()
     rows = np.stack(
@@ -240,7 +237,6 @@ def test_first_collision_equals_the_check_of_every_pair():
 
 @pytest.mark.parametrize("speed", [0.0, 0.3, 4.0, 12.0, 31.0])
 def test_hold_rollout_equals_the_refinement_rollout(speed):
-    from planner.guard import hold_rollout
     from planner.refinement import rollout_batch
 
     rng = np.random.default_rng(int(speed * 10))

@@ -1,0 +1,188 @@
+"""The collision guard's settings (:class:`GuardConfig`), checked where they enter.
+
+The rules that read them are in :mod:`planner.guard`; the rollouts and forecasts they check
+in :mod:`planner.collision_check`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from planner.token_forecast import FORECASTS
+
+ESCAPE_STEERS = tuple(round(0.1 * k, 1) for k in range(-5, 6))
+"""The guard's default escape steers (``hydranext@escape=off`` drops them): -0.5 to 0.5 by 0.1,
+normalised (at most half the lateral acceleration the actuation map's full steer asks for)."""
+
+
+@dataclass(frozen=True)
+class GuardConfig:
+    """Settings of :func:`planner.guard.guard_control`.
+
+    Parameters
+    ----------
+    horizon_s : float
+        How long the control is held and the agents extrapolated [s].
+    dt : float
+        Rollout step [s] (the policy period).
+    margin_m : float
+        Added to the ego's half length and half width [m].
+    emergency_decel : float or None
+        Deceleration of the emergency brake [m/s^2] (:func:`planner.guard.emergency_brake`);
+        the default is highway-env's acceleration limit. ``None`` turns the emergency brake off.
+    emergency_horizon_s : float
+        How long the brakes are held when the emergency brake compares them [s].
+    forecast : {"cv", "lane"}
+        How the agents move over the horizon (:mod:`planner.token_forecast`): their observed
+        velocity, or along the observed lane they drive on.
+    escape_steers : tuple of float
+        Normalised steers in [-1, 1] the guard tries when braking does not escape a hit, the
+        closest to the held steer first (:data:`ESCAPE_STEERS`); empty: the guard only brakes.
+    lane_half_width_m : float
+        How far from the nearest observed lane centreline the ego's centre may be for an
+        escape steer to count as on the road [m].
+    brake_unavoidable : bool
+        When neither braking nor an escape steer avoids a hit, brake also if braking hits as
+        soon as holding does, provided what the brake hits is ahead of the ego (braking lowers
+        the impact speed there; from behind it would raise it). Off: brake only when braking
+        hits later (the guard then released the brake just before an unavoidable impact).
+    follow_horizon_s : float or None
+        How long the control is held against the leaders alone, when the check of
+        ``horizon_s`` leaves it unchanged [s] (3 s: chosen on the validation seeds of the
+        dense highway, where it took 60 % success to 90 %); ``None``: no such check.
+    follow_lateral_m : float
+        How far from the ego's heading line (ego frame, ``|y|``) an agent ahead may be to count
+        as a leader [m]; a leader also heads within 45 degrees of the ego.
+    agent_braking : bool
+        Forecast an agent that slowed since the previous observation as braking on at that
+        rate, to a stop (the caller passes the accelerations of
+        :func:`planner.token_forecast.observed_accelerations`; one that sped up keeps its
+        speed; chosen on the validation seeds: the dense highway 90 -> 95 %, the suite 91.7 ->
+        95.0 %). Off: every agent keeps its observed speed.
+    follow_headway_s : float
+        The time headway the leaders' check keeps behind each leader: the leaders' boxes are
+        lengthened backward by the ego's speed times this [s], so that holding a control that
+        closes in to within that headway counts as reaching the leader (0: their boxes alone).
+    crossing_horizon_s : float or None
+        How long the control is held against the crossing agents alone (moving, heading more
+        than 45 degrees away from the ego's heading: crossing, entering a ring ahead of it, or
+        oncoming), when the checks above leave it unchanged [s] (3 s, with road keeping:
+        chosen on the junctions' validation seeds, 82.5 -> 90.0 % success, no failure to yield
+        left at the yield junction); ``None``: no such check.
+    crossing_gap_s : float
+        The time gap the crossing check keeps in front of each crossing agent: its box is
+        lengthened forward by its speed times this [s], so the ego may not pass through where
+        the agent will be within that time (a post-encroachment time).
+    crossing_forecast : {"cv", "lane"}
+        How the crossing agents move in that check (:mod:`planner.token_forecast`); ``"cv"``
+        where the caller passes no lanes.
+    crossing_brake_delay_s : float
+        The crossing check brakes only when holding the control this much longer [s] and
+        braking then would no longer stop short of the crossing agent's way: far from the
+        crossing it does not brake for a car that will have passed (0: brake as soon as
+        holding the control reaches a way that braking now stays clear of).
+    crossing_margin_m : float or None
+        The margin the crossing check adds to the ego's half length and half width [m], so
+        that the ego stops that far clear of a crossing car's path; ``None``: ``margin_m``.
+    crossing_speed_up : bool
+        In the crossing check, an agent that sped up since the previous observation (with
+        ``agent_braking``'s accelerations and the lane forecast) is forecast to speed up on at
+        that rate along its lane, to the lane's speed limit, and one pulling away from a stop
+        counts as crossing: a priority car that waited for other traffic and moves off. Off:
+        it keeps its observed speed.
+    crossing_hard_stop : bool
+        Whether the crossing check asks if a brake at ``emergency_decel`` (rather than the
+        actuation map's) still stops the ego clear of a crossing car before it gives up
+        braking.
+    road_half_width_m : float or None
+        Road keeping: when the ego's centre is within this of an observed lane centreline [m]
+        and holding the control for ``horizon_s`` takes it farther from all of them, the
+        smallest steer change that keeps it on them (and hits nobody) replaces the steer (2 m:
+        highway-env's lanes are 4 m wide; chosen with the crossing check, it took the
+        roundabout entry's off-road stretches from 2 to 0 in 40 validation episodes);
+        ``None``: no such rule.
+
+    Raises
+    ------
+    ValueError
+        For a non-positive horizon or step, a step longer than a horizon, a negative margin or
+        a non-positive emergency deceleration; the message names the value.
+    """
+
+    horizon_s: float = 1.0
+    dt: float = 0.1
+    margin_m: float = 0.2
+    emergency_decel: float | None = 5.0
+    emergency_horizon_s: float = 3.0
+    forecast: str = "cv"
+    escape_steers: tuple[float, ...] = ESCAPE_STEERS
+    lane_half_width_m: float = 2.5
+    brake_unavoidable: bool = True
+    follow_horizon_s: float | None = 3.0
+    follow_lateral_m: float = 2.0
+    agent_braking: bool = True
+    follow_headway_s: float = 0.0
+    crossing_horizon_s: float | None = 3.0
+    crossing_gap_s: float = 1.0
+    crossing_forecast: str = "lane"
+    crossing_brake_delay_s: float = 0.5
+    crossing_margin_m: float | None = None
+    crossing_hard_stop: bool = False
+    crossing_speed_up: bool = True
+    road_half_width_m: float | None = 2.0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.agent_braking, bool):
+            raise ValueError(f"agent_braking must be a bool, got {self.agent_braking!r}")
+        for name in ("crossing_hard_stop", "crossing_speed_up", "brake_unavoidable"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be a bool, got {getattr(self, name)!r}")
+        for name in ("forecast", "crossing_forecast"):
+            if getattr(self, name) not in FORECASTS:
+                raise ValueError(f"{name} must be one of {FORECASTS}, got {getattr(self, name)!r}")
+        steers = tuple(self.escape_steers)
+        for value in steers:
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ValueError(f"escape_steers must hold numbers, got {value!r}")
+            if not (np.isfinite(value) and -1 <= value <= 1):
+                raise ValueError(f"escape_steers must lie in [-1, 1], got {value!r}")
+        object.__setattr__(self, "escape_steers", steers)
+        _check_number("emergency_decel", self.emergency_decel, optional=True, positive=True)
+        for name in ("follow_horizon_s", "crossing_horizon_s"):
+            value = getattr(self, name)
+            _check_number(name, value, optional=True, positive=True)
+            if value is not None and self.dt > value:
+                raise ValueError(f"dt ({self.dt}) must not exceed {name} ({value})")
+        _check_number("crossing_margin_m", self.crossing_margin_m, optional=True, positive=False)
+        _check_number("road_half_width_m", self.road_half_width_m, optional=True, positive=True)
+        for name in ("crossing_gap_s", "follow_headway_s", "crossing_brake_delay_s"):
+            _check_number(name, getattr(self, name), optional=False, positive=False)
+        names = ("horizon_s", "dt", "margin_m", "emergency_horizon_s", "lane_half_width_m")
+        for name in (*names, "follow_lateral_m"):
+            _check_number(name, getattr(self, name), optional=False, positive=name != "margin_m")
+        for name in ("horizon_s", "emergency_horizon_s"):
+            if self.dt > getattr(self, name):
+                raise ValueError(f"dt ({self.dt}) must not exceed {name} ({getattr(self, name)})")
+
+    @property
+    def steps(self) -> int:
+        """Rollout steps."""
+        return max(1, round(self.horizon_s / self.dt))
+
+
+def _check_number(name: str, value: object, *, optional: bool, positive: bool) -> None:
+    """Raise a ``ValueError`` naming ``name`` unless ``value`` is a finite number (or None).
+
+    ``positive``: it must be above zero, else at least zero.
+    """
+    if value is None and optional:
+        return
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        kind = "a number or None" if optional else "a number"
+        raise ValueError(f"{name} must be {kind}, got {value!r}")
+    if positive and not (np.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be positive and finite, got {value!r}")
+    if not positive and not (np.isfinite(value) and value >= 0):
+        raise ValueError(f"{name} must be finite and non-negative, got {value!r}")
