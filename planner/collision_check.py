@@ -254,6 +254,7 @@ def collision_check(
     accelerations: np.ndarray | None = None,
     gap_s: float = 0.0,
     headway_m: float = 0.0,
+    rear_gap_s: float = 0.0,
     route: np.ndarray | None = None,
     speed_up: bool = False,
 ):
@@ -264,7 +265,8 @@ def collision_check(
     first collision (:func:`first_collision`) against the agents the ego can reach, moved as
     ``config.forecast`` says (forecast once, shared by every call), braking agents braking on
     with ``config.agent_braking``. With ``gap_s`` each agent's box reaches forward by its
-    observed speed times ``gap_s``, and backward by ``headway_m`` (``gap=False``: against the
+    observed speed times ``gap_s``, and backward by ``headway_m`` plus its speed times
+    ``rear_gap_s`` (``gap=False``: against the
     boxes alone, on the same forecast). With ``route`` the ego drives the rollout's speeds
     along the route (:func:`along_route`). With ``speed_up`` (and ``config.agent_braking``,
     the lane forecast) agents that sped up speed up on along their lanes to the lanes' limits
@@ -272,12 +274,13 @@ def collision_check(
     """
     plain_agents = np.asarray(agents, dtype=float)
     agents, shift = plain_agents, None
-    if gap_s > 0 or headway_m > 0:
+    if gap_s > 0 or headway_m > 0 or rear_gap_s > 0:
         agents = plain_agents.copy()
-        ahead = gap_s * np.hypot(agents[:, _VX], agents[:, _VY])
-        agents[:, _LEN] += ahead + headway_m
-        # the box grows forward by ``ahead`` and backward by ``headway_m``: its centre moves
-        shift = 0.5 * (ahead - headway_m)
+        agent_speed = np.hypot(agents[:, _VX], agents[:, _VY])
+        ahead, behind = gap_s * agent_speed, headway_m + rear_gap_s * agent_speed
+        agents[:, _LEN] += ahead + behind
+        # the box grows forward by ``ahead`` and backward by ``behind``: its centre moves
+        shift = 0.5 * (ahead - behind)
     braking = None
     if config.agent_braking and accelerations is not None:
         braking = np.asarray(accelerations, dtype=float)

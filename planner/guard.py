@@ -33,10 +33,11 @@ then brakes hard for the ego: a failure to give way). With ``GuardConfig.crossin
 unchanged control is also held for that horizon against the crossing agents alone (moving, and
 heading more than 45 degrees away from the ego: crossing, circulating in a ring ahead of its
 entry, or oncoming), each forecast along its observed lane with its box lengthened forward by
-``crossing_gap_s`` of its own travel, the ego driving the held speeds along its route; the
-guard brakes when the control reaches one of those boxes, braking now keeps the ego clear of
-the cars themselves, and braking ``crossing_brake_delay_s`` later would no longer keep it out of
-their gaps: it stops short of a crossing car's way, but never stops in it.
+``crossing_gap_s`` of its own travel (and backward by ``crossing_rear_gap_s``), the ego
+driving the held speeds along its route; the guard brakes when the control reaches one of those
+boxes, braking now keeps the ego clear of the cars themselves, and braking
+``crossing_brake_delay_s`` later would no longer keep it out of their gaps: it stops short of a
+crossing car's way, but never stops in it.
 
 The road-keeping rule (``GuardConfig.road_half_width_m``) is the one rule about the road: when
 the ego is on the observed lanes and holding the control for ``horizon_s`` takes it farther than
@@ -160,6 +161,7 @@ def guard_control(
             lanes,
             accelerations,
             config.crossing_gap_s,
+            rear_gap_s=config.crossing_rear_gap_s,
             route=route,
             speed_up=speed_up,
         )

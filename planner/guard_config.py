@@ -75,6 +75,10 @@ class GuardConfig:
         The time gap the crossing check keeps in front of each crossing agent: its box is
         lengthened forward by its speed times this [s], so the ego may not pass through where
         the agent will be within that time (a post-encroachment time).
+    crossing_rear_gap_s : float
+        The time gap the crossing check keeps behind each crossing agent: its box is also
+        lengthened backward by its speed times this [s], so the ego does not pass just behind a
+        car's tail (0: right behind it).
     crossing_forecast : {"cv", "lane"}
         How the crossing agents move in that check (:mod:`planner.token_forecast`); ``"cv"``
         where the caller passes no lanes.
@@ -126,6 +130,7 @@ class GuardConfig:
     follow_headway_s: float = 0.0
     crossing_horizon_s: float | None = 3.0
     crossing_gap_s: float = 1.0
+    crossing_rear_gap_s: float = 0.0
     crossing_forecast: str = "lane"
     crossing_brake_delay_s: float = 0.5
     crossing_margin_m: float | None = None
@@ -157,7 +162,8 @@ class GuardConfig:
                 raise ValueError(f"dt ({self.dt}) must not exceed {name} ({value})")
         _check_number("crossing_margin_m", self.crossing_margin_m, optional=True, positive=False)
         _check_number("road_half_width_m", self.road_half_width_m, optional=True, positive=True)
-        for name in ("crossing_gap_s", "follow_headway_s", "crossing_brake_delay_s"):
+        names = ("crossing_gap_s", "crossing_rear_gap_s", "follow_headway_s")
+        for name in (*names, "crossing_brake_delay_s"):
             _check_number(name, getattr(self, name), optional=False, positive=False)
         names = ("horizon_s", "dt", "margin_m", "emergency_horizon_s", "lane_half_width_m")
         for name in (*names, "follow_lateral_m"):

@@ -263,6 +263,11 @@ VARIANT_KEYS: dict[str, VariantKey] = {
         _guard_field("crossing_gap_s", "the crossing check is the guard's, which is off"),
         "the time gap the crossing check keeps in front of each crossing agent [s]",
     ),
+    "crossing_rear": VariantKey(
+        float,
+        _guard_field("crossing_rear_gap_s", "the crossing check is the guard's, which is off"),
+        "the time gap the crossing check keeps behind each crossing agent [s]",
+    ),
     "crossing_delay": VariantKey(
         float,
         _guard_field("crossing_brake_delay_s", "the crossing check is the guard's, which is off"),
