@@ -731,3 +731,22 @@ def test_the_crossing_check_sees_a_car_pulling_away_from_its_stop():
     assert crossers(car, mask, accelerations=np.zeros(1)).tolist() == [False]
     with pytest.raises(ValueError, match="crossing_speed_up"):
         GuardConfig(crossing_speed_up="on")
+
+
+def test_the_crossing_rear_gap_keeps_the_ego_off_a_crossing_cars_tail():
+    cruise = Control(0, 0.3, 0.0)
+    mask = np.array([True])
+    tail = GuardConfig(crossing_brake_delay_s=0.0)
+    rear = dataclasses.replace(tail, crossing_rear_gap_s=0.5)
+    # a car crossing at 7 m/s 12 m ahead: the ego at 6 m/s gets to its way in 1.4 s, when the
+    # car's tail is 0.1 m past the ego's box (with the 0.2 m margin): clear without a rear
+    # gap; half a second of the car's travel behind it (3.5 m) makes the check brake
+    car = agent_row(12.0, -6.0, vy=7.0, yaw=math.pi / 2)[None]
+    assert guard_control(cruise, car, mask, 6.0, tail, ACTUATION, BICYCLE) == (cruise, None)
+    control, reason = guard_control(cruise, car, mask, 6.0, rear, ACTUATION, BICYCLE)
+    assert control == Control(1, 0.0, 0.0) and "crossing agent 0" in reason
+    # 4 m farther on, its tail is past by more than that gap: no reason to wait
+    past = agent_row(12.0, -2.0, vy=7.0, yaw=math.pi / 2)[None]
+    assert guard_control(cruise, past, mask, 6.0, rear, ACTUATION, BICYCLE) == (cruise, None)
+    with pytest.raises(ValueError, match="crossing_rear_gap_s"):
+        GuardConfig(crossing_rear_gap_s=-0.5)
