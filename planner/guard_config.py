@@ -78,7 +78,9 @@ class GuardConfig:
     crossing_rear_gap_s : float
         The time gap the crossing check keeps behind each crossing agent: its box is also
         lengthened backward by its speed times this [s], so the ego does not pass just behind a
-        car's tail (0: right behind it).
+        car's tail (0: right behind it; 0.5 s: chosen on 200 junction validation episodes, where
+        it took the yield junction's crashes from 3 to 1, +0.7 DS [-0.1, +1.8], and 1 s did
+        no better).
     crossing_forecast : {"cv", "lane"}
         How the crossing agents move in that check (:mod:`planner.token_forecast`); ``"cv"``
         where the caller passes no lanes.
@@ -130,7 +132,7 @@ class GuardConfig:
     follow_headway_s: float = 0.0
     crossing_horizon_s: float | None = 3.0
     crossing_gap_s: float = 1.0
-    crossing_rear_gap_s: float = 0.0
+    crossing_rear_gap_s: float = 0.5
     crossing_forecast: str = "lane"
     crossing_brake_delay_s: float = 0.5
     crossing_margin_m: float | None = None

@@ -671,7 +671,12 @@ def test_hold_rollout_brakes_from_brake_after_on():
 def test_the_crossing_margin_widens_the_clearance_to_a_crossing_car():
     cruise = Control(0, 0.3, 0.0)
     mask = np.array([True])
-    base = GuardConfig(crossing_horizon_s=3.0, crossing_gap_s=0.0, crossing_brake_delay_s=0.0)
+    base = GuardConfig(
+        crossing_horizon_s=3.0,
+        crossing_gap_s=0.0,
+        crossing_rear_gap_s=0.0,
+        crossing_brake_delay_s=0.0,
+    )
     # a car crossing from the right just ahead of where the held ego gets to: clear with the
     # 0.2 m margin, not with 1.5 m
     car = agent_row(24.5, 12.0, vy=-7.0, yaw=-math.pi / 2)[None]
@@ -736,7 +741,7 @@ def test_the_crossing_check_sees_a_car_pulling_away_from_its_stop():
 def test_the_crossing_rear_gap_keeps_the_ego_off_a_crossing_cars_tail():
     cruise = Control(0, 0.3, 0.0)
     mask = np.array([True])
-    tail = GuardConfig(crossing_brake_delay_s=0.0)
+    tail = GuardConfig(crossing_brake_delay_s=0.0, crossing_rear_gap_s=0.0)
     rear = dataclasses.replace(tail, crossing_rear_gap_s=0.5)
     # a car crossing at 7 m/s 12 m ahead: the ego at 6 m/s gets to its way in 1.4 s, when the
     # car's tail is 0.1 m past the ego's box (with the 0.2 m margin): clear without a rear

@@ -111,7 +111,9 @@ def test_the_lane_forecast_does_not_brake_for_a_car_turning_away():
     control = Control(0, 0.3, 0.0)
     braked, reason = guard_control(control, agents, mask, 6.0, GuardConfig(), actuation, model)
     assert reason is not None and braked.brake == 1
-    lane_guard = GuardConfig(forecast="lane")
+    # (without the crossing check's rear gap, which keeps the ego half a second of the car's
+    # travel behind it once it drives ahead: a headway, not what this test is about)
+    lane_guard = GuardConfig(forecast="lane", crossing_rear_gap_s=0.0)
     along = guard_control(
         control, agents, mask, 6.0, lane_guard, actuation, model, (lanes, lane_mask)
     )
