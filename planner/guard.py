@@ -81,6 +81,7 @@ __all__ = [
     "ROAD_STEER_CHANGES",
     "GuardConfig",
     "crossers",
+    "crossing_braked",
     "emergency_accel",
     "emergency_brake",
     "guard_control",
@@ -102,6 +103,7 @@ def guard_control(
     lanes: tuple[np.ndarray, np.ndarray] | None = None,
     accelerations: np.ndarray | None = None,
     route: np.ndarray | None = None,
+    crossing_braking: bool = False,
 ) -> tuple[Control, str | None]:
     """Return the control to apply and, when the guard brakes or steers, why.
 
@@ -127,6 +129,9 @@ def guard_control(
         ego drives the held control's speeds along the route
         (:func:`planner.collision_check.along_route`), since the steer of the moment is no
         forecast of a turn across a junction; without a route, the held control's own path.
+    crossing_braking : bool
+        Whether the previous step's control was the crossing check's brake
+        (:func:`crossing_braked` of its reason), for ``config.crossing_hold_brake``.
 
     Returns
     -------
@@ -165,7 +170,8 @@ def guard_control(
             route=route,
             speed_up=speed_up,
         )
-        guarded, reason = _crossing_guard(control, check, crossing, actuation)
+        held = crossing_braking and config.crossing_hold_brake
+        guarded, reason = _crossing_guard(control, check, crossing, actuation, held)
     if reason is None and config.road_half_width_m is not None and lanes is not None:
         guarded, reason = _road_guard(control, near, speed, config, actuation, model, lanes)
     return guarded, reason
@@ -244,7 +250,11 @@ def crossers(
 
 
 def _crossing_guard(
-    control: Control, check, crossing: GuardConfig, actuation: ActuationMap
+    control: Control,
+    check,
+    crossing: GuardConfig,
+    actuation: ActuationMap,
+    braking: bool = False,
 ) -> tuple[Control, str | None]:
     """Apply the crossing rule of :func:`guard_control`: brake only where braking stays clear.
 
@@ -252,7 +262,8 @@ def _crossing_guard(
     (``gap=False``) against the boxes alone. A brake that still reaches a crossing agent's box (the
     ego is in its way already) is no better than going on: then the control is kept. So is
     a control after which a brake ``crossing_brake_delay_s`` later still keeps out of every
-    time gap: the ego need not brake yet.
+    time gap: the ego need not brake yet, unless it is ``braking`` for one already (a brake
+    held, :attr:`GuardConfig.crossing_hold_brake`).
     """
     if check is None:
         return control, None
@@ -268,13 +279,18 @@ def _crossing_guard(
         )
     if check(stop, stop_map, gap=False)[1] is not None:
         return control, None
-    delay = round(crossing.crossing_brake_delay_s / crossing.dt)
+    delay = 0 if braking else round(crossing.crossing_brake_delay_s / crossing.dt)
     if delay > 0 and check(control, actuation, delay)[1] is None:
         return control, None  # the ego can still stop short after holding the control longer
-    return stop, (
-        f"guard: holding the control takes crossing agent {agent}'s way in "
-        f"{hit * crossing.dt:.1f} s; braking"
-    )
+    return stop, (f"{_CROSSING_REASON} {agent}'s way in {hit * crossing.dt:.1f} s; braking")
+
+
+_CROSSING_REASON = "guard: holding the control takes crossing agent"
+
+
+def crossing_braked(reason: str | None) -> bool:
+    """Return whether ``reason`` (of :func:`guard_control`) is the crossing check's brake."""
+    return reason is not None and reason.startswith(_CROSSING_REASON)
 
 
 def _follow_guard(

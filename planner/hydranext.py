@@ -57,7 +57,13 @@ from learned.pi_traj import ScoreWeights
 from learned.schema import TRAJ_DT, TRAJ_STEPS
 from planner.branches import SAFE_CONTROL, LearnedPolicy
 from planner.comfort import ComfortConfig, ComfortStage
-from planner.guard import GuardConfig, emergency_accel, emergency_brake, guard_control
+from planner.guard import (
+    GuardConfig,
+    crossing_braked,
+    emergency_accel,
+    emergency_brake,
+    guard_control,
+)
 from planner.refinement import (
     POLICY_HZ,
     RefinementConfig,
@@ -461,6 +467,7 @@ class HydraNeXtPolicy(ProposalSampling, LearnedPolicy):
         self._comfort = None if config.comfort is None else ComfortStage(config.comfort)
         self.last: StepRecord | None = None
         self._previous_observation: Observation | None = None  # for the guard's agent_braking
+        self._crossing_braking = False  # the previous step was the crossing check's brake
 
     def reset(self, context: EpisodeContext) -> None:
         """Clear the PID windows (and the T tracker) and seed the sampler from the episode seed."""
@@ -473,6 +480,7 @@ class HydraNeXtPolicy(ProposalSampling, LearnedPolicy):
         self._seed(context.seed)
         self.last = None
         self._previous_observation = None
+        self._crossing_braking = False
 
     # ------------------------------------------------------------------ branches
     @staticmethod
@@ -692,9 +700,18 @@ class HydraNeXtPolicy(ProposalSampling, LearnedPolicy):
             if self.config.guard.agent_braking and previous is not None:
                 accelerations = observed_accelerations(previous, observation)
             control, reason = guard_control(
-                record.control, *scene, actuation, bicycle, lanes, accelerations, observation.route
+                record.control,
+                *scene,
+                actuation,
+                bicycle,
+                lanes,
+                accelerations,
+                observation.route,
+                self._crossing_braking,
             )
+            self._crossing_braking = crossing_braked(reason)
         except Exception as exc:  # noqa: BLE001 - the guard must never end an episode
+            self._crossing_braking = False
             record.fallbacks.append(f"guard failed: {type(exc).__name__}: {exc}")
             return record
         finally:

@@ -263,6 +263,11 @@ VARIANT_KEYS: dict[str, VariantKey] = {
         _guard_field("crossing_gap_s", "the crossing check is the guard's, which is off"),
         "the time gap the crossing check keeps in front of each crossing agent [s]",
     ),
+    "crossing_hold": VariantKey(
+        _on_off,
+        _guard_field("crossing_hold_brake", "the crossing check is the guard's, which is off"),
+        "the crossing check keeps braking once it brakes, not only at the last moment: on or off",
+    ),
     "crossing_rear": VariantKey(
         float,
         _guard_field("crossing_rear_gap_s", "the crossing check is the guard's, which is off"),

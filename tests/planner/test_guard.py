@@ -15,6 +15,7 @@ from planner.guard import (
     ESCAPE_STEERS,
     GuardConfig,
     crossers,
+    crossing_braked,
     emergency_accel,
     emergency_brake,
     guard_control,
@@ -755,3 +756,29 @@ def test_the_crossing_rear_gap_keeps_the_ego_off_a_crossing_cars_tail():
     assert guard_control(cruise, past, mask, 6.0, rear, ACTUATION, BICYCLE) == (cruise, None)
     with pytest.raises(ValueError, match="crossing_rear_gap_s"):
         GuardConfig(crossing_rear_gap_s=-0.5)
+
+
+def test_a_held_crossing_brake_does_not_wait_for_the_last_moment_again():
+    cruise = Control(0, 0.3, 0.0)
+    mask = np.array([True])
+    delay = GuardConfig(crossing_brake_delay_s=0.5)
+    hold = dataclasses.replace(delay, crossing_hold_brake=True)
+    # 20 m from the crossing car's lane at 8 m/s the delay lets the ego go on ...
+    car = agent_row(20.0, 15.0, vy=-7.0, yaw=-math.pi / 2)[None]
+    assert guard_control(cruise, car, mask, 8.0, hold, ACTUATION, BICYCLE) == (cruise, None)
+    # ... but not once the check is braking for it: the brake is held
+    control, reason = guard_control(
+        cruise, car, mask, 8.0, hold, ACTUATION, BICYCLE, crossing_braking=True
+    )
+    assert control == Control(1, 0.0, 0.0) and crossing_braked(reason)
+    assert guard_control(
+        cruise, car, mask, 8.0, delay, ACTUATION, BICYCLE, crossing_braking=True
+    ) == (cruise, None)
+    # a car that has crossed is no reason to hold it
+    gone = agent_row(20.0, -8.0, vy=-7.0, yaw=-math.pi / 2)[None]
+    assert guard_control(
+        cruise, gone, mask, 8.0, hold, ACTUATION, BICYCLE, crossing_braking=True
+    ) == (cruise, None)
+    assert not crossing_braked(None) and not crossing_braked("guard: holding the control hits")
+    with pytest.raises(ValueError, match="crossing_hold_brake"):
+        GuardConfig(crossing_hold_brake=None)
