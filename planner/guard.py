@@ -131,7 +131,7 @@ def guard_control(
         forecast of a turn across a junction; without a route, the held control's own path.
     crossing_braking : bool
         Whether the previous step's control was the crossing check's brake
-        (:func:`crossing_braked` of its reason), for ``config.crossing_hold_brake``.
+        (:func:`crossing_braked` of its reason), for ``config.crossing_hold_speed``.
 
     Returns
     -------
@@ -170,7 +170,8 @@ def guard_control(
             route=route,
             speed_up=speed_up,
         )
-        held = crossing_braking and config.crossing_hold_brake
+        hold = config.crossing_hold_speed
+        held = crossing_braking and hold is not None and float(speed) > hold
         guarded, reason = _crossing_guard(control, check, crossing, actuation, held)
     if reason is None and config.road_half_width_m is not None and lanes is not None:
         guarded, reason = _road_guard(control, near, speed, config, actuation, model, lanes)
@@ -263,7 +264,7 @@ def _crossing_guard(
     ego is in its way already) is no better than going on: then the control is kept. So is
     a control after which a brake ``crossing_brake_delay_s`` later still keeps out of every
     time gap: the ego need not brake yet, unless it is ``braking`` for one already (a brake
-    held, :attr:`GuardConfig.crossing_hold_brake`).
+    held, :attr:`GuardConfig.crossing_hold_speed`).
     """
     if check is None:
         return control, None

@@ -89,12 +89,14 @@ class GuardConfig:
         braking then would no longer stop short of the crossing agent's way: far from the
         crossing it does not brake for a car that will have passed (0: brake as soon as
         holding the control reaches a way that braking now stays clear of).
-    crossing_hold_brake : bool
-        Once the crossing check brakes, it keeps braking while holding the control would still
-        take a crossing agent's way (and braking stays clear of it), without waiting for the
-        last moment again (``crossing_brake_delay_s`` applies to the first brake only): the
-        ego does not creep up to the edge of the stop between brakes. The caller says whether
-        the previous step was such a brake (:func:`planner.guard.crossing_braked`).
+    crossing_hold_speed : float or None
+        Once the crossing check brakes, it keeps braking while the ego is faster than this
+        [m/s] and holding the control would still take a crossing agent's way (and braking
+        stays clear of it), without waiting for the last moment again
+        (``crossing_brake_delay_s`` applies to the first brake only): a moving ego does not
+        creep up to the edge of the stop between brakes, and a slow one may still inch
+        forward to a gap. The caller says whether the previous step was such a brake
+        (:func:`planner.guard.crossing_braked`). ``None``: the delay applies at every step.
     crossing_margin_m : float or None
         The margin the crossing check adds to the ego's half length and half width [m], so
         that the ego stops that far clear of a crossing car's path; ``None``: ``margin_m``.
@@ -141,7 +143,7 @@ class GuardConfig:
     crossing_rear_gap_s: float = 0.5
     crossing_forecast: str = "lane"
     crossing_brake_delay_s: float = 0.5
-    crossing_hold_brake: bool = False
+    crossing_hold_speed: float | None = None
     crossing_margin_m: float | None = None
     crossing_hard_stop: bool = False
     crossing_speed_up: bool = True
@@ -150,8 +152,7 @@ class GuardConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.agent_braking, bool):
             raise ValueError(f"agent_braking must be a bool, got {self.agent_braking!r}")
-        flags = ("crossing_hard_stop", "crossing_speed_up", "crossing_hold_brake")
-        for name in (*flags, "brake_unavoidable"):
+        for name in ("crossing_hard_stop", "crossing_speed_up", "brake_unavoidable"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be a bool, got {getattr(self, name)!r}")
         for name in ("forecast", "crossing_forecast"):
@@ -171,6 +172,9 @@ class GuardConfig:
             if value is not None and self.dt > value:
                 raise ValueError(f"dt ({self.dt}) must not exceed {name} ({value})")
         _check_number("crossing_margin_m", self.crossing_margin_m, optional=True, positive=False)
+        _check_number(
+            "crossing_hold_speed", self.crossing_hold_speed, optional=True, positive=False
+        )
         _check_number("road_half_width_m", self.road_half_width_m, optional=True, positive=True)
         names = ("crossing_gap_s", "crossing_rear_gap_s", "follow_headway_s")
         for name in (*names, "crossing_brake_delay_s"):

@@ -97,6 +97,7 @@ def _number_or_off(unit: str) -> Callable[[str], float | None]:
 
 _seconds_or_off = _number_or_off("seconds")
 _metres_or_off = _number_or_off("metres")
+_speed_or_off = _number_or_off("m/s")
 
 
 def _checkpoint_dir(value: str) -> str:
@@ -264,9 +265,9 @@ VARIANT_KEYS: dict[str, VariantKey] = {
         "the time gap the crossing check keeps in front of each crossing agent [s]",
     ),
     "crossing_hold": VariantKey(
-        _on_off,
-        _guard_field("crossing_hold_brake", "the crossing check is the guard's, which is off"),
-        "the crossing check keeps braking once it brakes, not only at the last moment: on or off",
+        _speed_or_off,
+        _guard_field("crossing_hold_speed", "the crossing check is the guard's, which is off"),
+        "above this speed the crossing check keeps braking once it brakes [m/s], or off",
     ),
     "crossing_rear": VariantKey(
         float,

@@ -762,7 +762,7 @@ def test_a_held_crossing_brake_does_not_wait_for_the_last_moment_again():
     cruise = Control(0, 0.3, 0.0)
     mask = np.array([True])
     delay = GuardConfig(crossing_brake_delay_s=0.5)
-    hold = dataclasses.replace(delay, crossing_hold_brake=True)
+    hold = dataclasses.replace(delay, crossing_hold_speed=2.0)
     # 20 m from the crossing car's lane at 8 m/s the delay lets the ego go on ...
     car = agent_row(20.0, 15.0, vy=-7.0, yaw=-math.pi / 2)[None]
     assert guard_control(cruise, car, mask, 8.0, hold, ACTUATION, BICYCLE) == (cruise, None)
@@ -780,5 +780,10 @@ def test_a_held_crossing_brake_does_not_wait_for_the_last_moment_again():
         cruise, gone, mask, 8.0, hold, ACTUATION, BICYCLE, crossing_braking=True
     ) == (cruise, None)
     assert not crossing_braked(None) and not crossing_braked("guard: holding the control hits")
-    with pytest.raises(ValueError, match="crossing_hold_brake"):
-        GuardConfig(crossing_hold_brake=None)
+    # slower than the hold speed, the delay applies again: the ego may inch forward
+    slow = dataclasses.replace(hold, crossing_hold_speed=9.0)
+    assert guard_control(
+        cruise, car, mask, 8.0, slow, ACTUATION, BICYCLE, crossing_braking=True
+    ) == (cruise, None)
+    with pytest.raises(ValueError, match="crossing_hold_speed"):
+        GuardConfig(crossing_hold_speed=-1.0)

@@ -55,7 +55,7 @@ def test_variant_settings_reach_the_planner():
     assert not make_policy("hydranext@crossing_speedup=off").config.guard.crossing_speed_up
     assert make_policy("hydranext@crossing_margin=1").config.guard.crossing_margin_m == 1.0
     assert make_policy("hydranext@crossing_rear=0.5").config.guard.crossing_rear_gap_s == 0.5
-    assert make_policy("hydranext@crossing_hold=on").config.guard.crossing_hold_brake
+    assert make_policy("hydranext@crossing_hold=2").config.guard.crossing_hold_speed == 2.0
     assert make_policy("hydranext@road=2").config.guard.road_half_width_m == 2.0
     assert make_policy("hydranext@road=off").config.guard.road_half_width_m is None
     with pytest.raises(ValueError, match="road.*metres"):
