@@ -99,7 +99,11 @@ class GuardConfig:
         (:func:`planner.guard.crossing_braked`). ``None``: the delay applies at every step.
     crossing_margin_m : float or None
         The margin the crossing check adds to the ego's half length and half width [m], so
-        that the ego stops that far clear of a crossing car's path; ``None``: ``margin_m``.
+        that the ego stops that far clear of a crossing car's path; ``None``: ``margin_m``
+        (0.5 m: the junction traffic counts whatever is within 0.4 m of its own width as on
+        its path and brakes for it; chosen on 200 junction validation episodes, +0.7 DS
+        [-0.0, +1.7], 10 won / 2 lost against 0.2 m, the left turn's failures to yield 7 -> 5;
+        1 m did no better).
     crossing_speed_up : bool
         In the crossing check, an agent that sped up since the previous observation (with
         ``agent_braking``'s accelerations and the lane forecast) is forecast to speed up on at
@@ -144,7 +148,7 @@ class GuardConfig:
     crossing_forecast: str = "lane"
     crossing_brake_delay_s: float = 0.5
     crossing_hold_speed: float | None = None
-    crossing_margin_m: float | None = None
+    crossing_margin_m: float | None = 0.5
     crossing_hard_stop: bool = False
     crossing_speed_up: bool = True
     road_half_width_m: float | None = 2.0

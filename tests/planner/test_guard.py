@@ -742,7 +742,7 @@ def test_the_crossing_check_sees_a_car_pulling_away_from_its_stop():
 def test_the_crossing_rear_gap_keeps_the_ego_off_a_crossing_cars_tail():
     cruise = Control(0, 0.3, 0.0)
     mask = np.array([True])
-    tail = GuardConfig(crossing_brake_delay_s=0.0, crossing_rear_gap_s=0.0)
+    tail = GuardConfig(crossing_brake_delay_s=0.0, crossing_rear_gap_s=0.0, crossing_margin_m=0.2)
     rear = dataclasses.replace(tail, crossing_rear_gap_s=0.5)
     # a car crossing at 7 m/s 12 m ahead: the ego at 6 m/s gets to its way in 1.4 s, when the
     # car's tail is 0.1 m past the ego's box (with the 0.2 m margin): clear without a rear
