@@ -370,6 +370,34 @@ def test_the_guard_gets_the_agents_accelerations_from_the_step_before(
     assert seen and all(a is None for a in seen)
 
 
+def test_the_guard_hears_whether_its_previous_step_was_the_crossing_brake(
+    checkpoint, short_episodes, monkeypatch
+):
+    """crossing_hold_speed: the policy passes the previous step's crossing brake on, per episode."""
+    import planner.hydranext as hn
+    from planner.guard import crossing_braked
+
+    torch.set_num_threads(1)
+    seen = []
+
+    def every_other_step(control, *args):
+        seen.append(args[9])  # crossing_braking (args[8] is the route)
+        if len(seen) % 2:
+            return Control(
+                1, 0.0, control.steer
+            ), "guard: holding the control takes crossing agent 0"
+        return control, None
+
+    monkeypatch.setattr(hn, "guard_control", every_other_step)
+    policy = HydraNeXtPolicy(dataclasses.replace(PAPER, guard=GuardConfig()), checkpoint)
+    for _ in range(2):  # reset forgets the last episode's brake
+        seen.clear()
+        result = run_episode(policy, SCENARIO, 100_000)
+        assert len(seen) == len(result.trace.controls) > 2
+        assert seen == [k % 2 == 1 for k in range(len(seen))]
+    assert crossing_braked("guard: holding the control takes crossing agent 0")
+
+
 def test_failing_guard_keeps_the_control_and_says_so(checkpoint, scene, monkeypatch):
     import planner.hydranext as hn
 
