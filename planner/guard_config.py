@@ -59,8 +59,9 @@ class GuardConfig:
         Forecast an agent that slowed since the previous observation as braking on at that
         rate, to a stop (the caller passes the accelerations of
         :func:`planner.token_forecast.observed_accelerations`; one that sped up keeps its
-        speed; chosen on the validation seeds: the dense highway 90 -> 95 %, the suite 91.7 ->
-        95.0 %). Off: every agent keeps its observed speed.
+        speed, except in the crossing check with ``crossing_speed_up``; chosen on the
+        validation seeds: the dense highway 90 -> 95 %, the suite 91.7 -> 95.0 %). Off: every
+        agent keeps its observed speed.
     follow_headway_s : float
         The time headway the leaders' check keeps behind each leader: the leaders' boxes are
         lengthened backward by the ego's speed times this [s], so that holding a control that
