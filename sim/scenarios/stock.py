@@ -23,7 +23,13 @@ privileged policies what the project's scenarios give them, and changes as littl
   backwards (highway-env's speed floor is -40 m/s; IDM traffic stopped behind a car can roll
   back) - traffic speeds are clipped at zero after every step; two-way's lane reward, which
   divides by zero on a one-lane road, counts 0 there. Everything else (road, traffic,
-  rewards, time limits) is the environment's own; ``info["env_reward"]`` is its reward.
+  rewards, time limits) is the environment's own; ``info["env_reward"]`` is its reward;
+- highway-env's intersection sets its traffic's IDM parameters on the traffic *class*
+  (``DISTANCE_WANTED = 7``, ``COMFORT_ACC_MAX = 6``, ``COMFORT_ACC_MIN = -3`` on
+  ``IDMVehicle``), which changed every later episode in the same process, stock or not (the
+  expert crashed at merge-v0 after an intersection episode and arrived without one); there
+  the traffic is a private subclass of the configured class (:func:`private_traffic_class`,
+  the same name and behaviour), so the parameters stay the intersection's.
 
 Environments that cannot be driven this way raise a ``ValueError`` that says why
 (:data:`UNSUPPORTED`).
@@ -45,6 +51,7 @@ from typing import ClassVar
 
 import gymnasium as gym
 import numpy as np
+from highway_env import utils
 from highway_env.envs.common.action import ContinuousAction
 from highway_env.vehicle.controller import MDPVehicle
 
@@ -213,6 +220,9 @@ class StockAdapter:
                         lane.speed_limit = float(limit)
 
     def _reset(self) -> None:
+        if family(self.STOCK_ID) in CLASS_MUTATING_FAMILIES:
+            traffic = self.config["other_vehicles_type"]
+            self.config["other_vehicles_type"] = private_traffic_class(traffic)
         super()._reset()
         self.route = route_for(self, self.STOCK_ID, self.time_limit_s)
         self.scenario_spec = stock_spec(self.STOCK_ID, self.time_limit_s)
@@ -279,6 +289,29 @@ class StockAdapter:
         if terminated:
             return "arrived" if getattr(self.route, "arrive_when_ended", False) else "ended"
         return None
+
+
+CLASS_MUTATING_FAMILIES = frozenset({"intersection"})
+"""Stock families whose vehicle set-up assigns the traffic class's attributes."""
+
+
+def private_traffic_class(path: str) -> str:
+    """Return the path of a private subclass of the vehicle class at ``path`` (made once).
+
+    It has the same ``__name__`` (infractions name the class) and adds nothing; an
+    environment that assigns attributes on its traffic class then changes this subclass, not
+    the class that every other environment's traffic uses. A path already private is returned
+    as it is.
+    """
+    module_name, _, class_name = path.rpartition(".")
+    if module_name == __name__ and class_name.startswith("_Private_"):
+        return path
+    private = "_Private_" + path.replace(".", "_")
+    if private not in globals():
+        base = utils.class_from_path(path)
+        cls = type(base.__name__, (base,), {"__module__": __name__, "__qualname__": private})
+        globals()[private] = cls
+    return f"{__name__}.{private}"
 
 
 def stock_class(env_id: str) -> type:

@@ -83,6 +83,26 @@ def test_traffic_never_drives_backwards():
     env.close()
 
 
+def test_the_intersection_keeps_its_traffic_parameters_to_itself():
+    """highway-env's intersection assigns IDM parameters on the traffic class: a private one."""
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    names = ("DISTANCE_WANTED", "COMFORT_ACC_MAX", "COMFORT_ACC_MIN")
+    before = {name: getattr(IDMVehicle, name) for name in names}
+    env, core = _core("intersection-v1")
+    traffic = [v for v in core.road.vehicles if v is not core.ego]
+    assert traffic and all(isinstance(v, IDMVehicle) for v in traffic)
+    assert {type(v).__name__ for v in traffic} == {"IDMVehicle"}  # infractions name it
+    assert all(v.DISTANCE_WANTED == 7 and v.COMFORT_ACC_MIN == -3 for v in traffic)
+    assert {name: getattr(IDMVehicle, name) for name in names} == before
+    env.close()
+    # and a highway built after it has highway-env's own parameters
+    env, core = _core("highway-fast-v0")
+    other = next(v for v in core.road.vehicles if v is not core.ego)
+    assert other.DISTANCE_WANTED == before["DISTANCE_WANTED"]
+    env.close()
+
+
 SUPPORTED = [e for e in stock_ids() if family(e) not in UNSUPPORTED]
 
 
