@@ -219,12 +219,13 @@ def lane_following(
         offset = points[..., [_LX, _LY]] - tokens[k, [_X, _Y]]
         distance = np.hypot(offset[..., 0], offset[..., 1])
         aligned = points[..., _LCOS] * tokens[k, _COS] + points[..., _LSIN] * tokens[k, _SIN]
-        if top is not None and (valid_points & (aligned >= cos_match)).any():
+        heading_along = valid_points & (aligned >= cos_match)
+        if top is not None and heading_along.any():
             # the speed limit of the nearest lane point the agent heads along, however far
-            nearest = np.argmin(np.where(valid_points & (aligned >= cos_match), distance, np.inf))
+            nearest = np.argmin(np.where(heading_along, distance, np.inf))
             limit = float(points[..., _LIMIT].reshape(-1)[nearest])
             top[k] = max(speed[k], limit) if limit > 0 else speed[k]
-        candidates = valid_points & (distance <= match_distance) & (aligned >= cos_match)
+        candidates = heading_along & (distance <= match_distance)
         if not candidates.any():
             continue
         lane, index = np.unravel_index(
