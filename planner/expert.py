@@ -51,11 +51,20 @@ class ExpertConfig:
         A lateral move takes ``max(20 m, lane_change_time * v)`` of road [s], with ``v`` the
         speed expected during the move (the current one, plus up to 4 m/s if below the limit),
         which keeps its lateral acceleration near 3 m/s^2.
+    evasive_times, evasive_min_length : tuple of float, float
+        When no proposal is safe, moves to the lanes on either side of the ego's that take
+        ``max(evasive_min_length, t * v)`` of road, for each ``t`` [s] of ``evasive_times``,
+        are rolled out and scored too, before the expert brakes in its lane (a lead that
+        brakes harder than the ego can, close ahead, is passed, not hit); empty: never.
     idm_min_gap, idm_headway, idm_accel, idm_decel : float
         IDM's minimum gap [m], time headway [s], maximum acceleration and comfortable
         deceleration [m/s^2].
     stop_decel : float
         Deceleration of the emergency-stop profile [m/s^2].
+    emergency_decel : float or None
+        When no proposal is safe, the brake is applied at this deceleration (PDM-Closed's
+        emergency brake; the actuation map's full brake with this ``brake_decel``); None: at
+        the actuation map's own brake level [m/s^2].
     line_decel : float
         At a stop line (:mod:`planner.junction`) the proposals brake once stopping at the
         line needs this deceleration, at the deceleration that stops them there [m/s^2].
@@ -92,11 +101,14 @@ class ExpertConfig:
     speed_fractions: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8, 1.0)
     small_offsets: tuple[float, ...] = (-1.0, 1.0)
     lane_change_time: float = 3.0
+    evasive_times: tuple[float, ...] = (1.0, 1.5, 2.0)
+    evasive_min_length: float = 8.0
     idm_min_gap: float = 2.0
     idm_headway: float = 1.5
     idm_accel: float = 2.0
     idm_decel: float = 3.0
     stop_decel: float = 4.0
+    emergency_decel: float | None = 5.0
     line_decel: float = 2.5
     preview_s: float = 3.0
     curve_lateral_accel: float = 4.0
@@ -110,6 +122,21 @@ class ExpertConfig:
     stop_speed: float = 0.5
     tracker: str = "lqr"
     junction: JunctionConfig = field(default_factory=JunctionConfig)
+
+
+@dataclass(frozen=True)
+class _PlanInputs:
+    """What one planning step's proposal sets share."""
+
+    tables: RouteTables
+    window: LocalPath
+    forecast: AgentForecast
+    s0: float
+    v0: float
+    steps: int
+    near_junction: bool
+    line: float | None
+    profiles: list[str]
 
 
 @dataclass
@@ -193,6 +220,7 @@ class ExpertPolicy(Policy):
         self._feedforward = bool(getattr(self.tracker, "acceleration_feedforward", False))
         self._near_junction = False
         self._line: float | None = None
+        self._emergency = False
 
     def reset(self, context: EpisodeContext) -> None:
         """Forget the previous plan."""
@@ -204,6 +232,7 @@ class ExpertPolicy(Policy):
         self.junction.reset()
         self._near_junction = False
         self._line = None
+        self._emergency = False
 
     # ------------------------------------------------------------------ geometry
     def _route_tables(self, route) -> RouteTables:
@@ -307,19 +336,92 @@ class ExpertPolicy(Policy):
             if abs(expected - d0) < 1.0:
                 start_s[same], start_d[same], length[same] = t_s, t_d, t_len
 
+        inputs = _PlanInputs(tables, window, forecast, s0, v0, steps, near_junction, line, profiles)
+        reference, rollout, terms = self._evaluate(
+            state, inputs, lat, prof, start_s, start_d, length
+        )
+        scores = self._weigh(terms, lat, prof)
+        if scores.max() <= 0.0 and cfg.evasive_times:
+            # nothing safe: try brisk moves to a neighbouring lane before braking in this one
+            # (a lead braking harder than the ego can, close ahead, is passed, not hit)
+            e_lat, e_prof, e_len = self._evasive_set(tables, s0, d0, width, v_move, profiles)
+            if e_lat.size:
+                e_start_s, e_start_d = np.full(e_lat.size, s0), np.full(e_lat.size, d0)
+                e_ref, e_roll, e_terms = self._evaluate(
+                    state, inputs, e_lat, e_prof, e_start_s, e_start_d, e_len
+                )
+                e_scores = self._weigh(e_terms, e_lat, e_prof)
+                if e_scores.max() > 0.0:
+                    lat = np.concatenate([lat, e_lat])
+                    prof = prof + e_prof
+                    start_s = np.concatenate([start_s, e_start_s])
+                    start_d = np.concatenate([start_d, e_start_d])
+                    length = np.concatenate([length, e_len])
+                    reference = np.concatenate([reference, e_ref])
+                    rollout = np.concatenate([rollout, e_roll])
+                    terms = {k: np.concatenate([terms[k], e_terms[k]]) for k in terms}
+                    scores = np.concatenate([scores, e_scores])
+        is_stop = np.array([p == "stop" for p in prof])
+        self._emergency = bool(scores.max() <= 0.0)
+        if self._emergency:
+            # nothing safe: brake (PDM's emergency brake) on the drivable path that hits
+            # latest, when equal the one driven last step (a lane change under way goes on),
+            # then the nearest
+            keep = np.flatnonzero(is_stop)
+            last = np.inf if self._last_target is None else self._last_target
+            order = np.lexsort(
+                (
+                    -np.abs(lat[keep] - d0),
+                    np.abs(lat[keep] - last) < 0.05,
+                    terms["collision_time"][keep],
+                    terms["drivable"][keep],
+                )
+            )
+            best = int(keep[order[-1]])
+        else:
+            best = int(np.argmax(scores))
+        self._last_target = float(lat[best])
+        if (
+            self._transition is None
+            or abs(self._transition[0] - lat[best]) > 0.05
+            or not (start_s[best] == self._transition[1])
+        ):
+            self._transition = (
+                float(lat[best]),
+                float(start_s[best]),
+                float(start_d[best]),
+                float(length[best]),
+            )
+        return Proposals(lat, prof, reference, rollout, scores, terms, best)
+
+    def _evaluate(
+        self,
+        state: np.ndarray,
+        inputs: _PlanInputs,
+        lat: np.ndarray,
+        prof: list[str],
+        start_s: np.ndarray,
+        start_d: np.ndarray,
+        length: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+        """Build, roll out and score one set of proposals (reference, rollout, score terms)."""
+        cfg = self.config
+        tables, window, forecast = inputs.tables, inputs.window, inputs.forecast
+        s0, v0, steps, line = inputs.s0, inputs.v0, inputs.steps, inputs.line
+        near_junction = inputs.near_junction
+        n = lat.size
+
         def offset_at(s):  # (P, ...) lateral offset of each proposal's path at route s
             shape = (-1,) + (1,) * (np.ndim(s) - 1)
             u = (s - start_s.reshape(shape)) / length.reshape(shape)
             d_from = start_d.reshape(shape)
             return d_from + (lat.reshape(shape) - d_from) * _smoothstep(u)
 
-        fractions = np.array(
-            [
-                cfg.speed_fractions[i] if i < len(cfg.speed_fractions) else 1.0
-                for i in range(len(profiles))
-            ]
-            * len(targets)
-        )
+        fraction_of = {
+            name: cfg.speed_fractions[i] if i < len(cfg.speed_fractions) else 1.0
+            for i, name in enumerate(inputs.profiles)
+        }
+        fractions = np.array([fraction_of[name] for name in prof])
         is_stop = np.array([p == "stop" for p in prof])
         is_go = np.array([p == "go" for p in prof])
         half_len = 0.5 * self.params.length
@@ -413,6 +515,12 @@ class ExpertPolicy(Policy):
 
         rollout = self._track_batch(state, reference)
         terms = self._score(rollout, s_hist, forecast, tables, window, s0, lat, line)
+        return reference, rollout, terms
+
+    def _weigh(self, terms: dict[str, np.ndarray], lat: np.ndarray, prof: list[str]) -> np.ndarray:
+        """Return the proposals' scores from their terms (0: unsafe)."""
+        cfg = self.config
+        is_go = np.array([p == "go" for p in prof])
         w = cfg.weights
         weighted = (
             w[0] * terms["progress"]
@@ -431,25 +539,31 @@ class ExpertPolicy(Policy):
             scores = scores + cfg.hysteresis * (np.abs(lat - self._last_target) < 0.05) * (
                 scores > 0
             )
-        if scores.max() <= 0.0:
-            # nothing safe: brake on the current path (PDM's emergency brake)
-            keep = np.flatnonzero(is_stop)
-            best = int(keep[np.argmin(np.abs(lat[keep] - d0))])
-        else:
-            best = int(np.argmax(scores))
-        self._last_target = float(lat[best])
-        if (
-            self._transition is None
-            or abs(self._transition[0] - lat[best]) > 0.05
-            or not (start_s[best] == self._transition[1])
-        ):
-            self._transition = (
-                float(lat[best]),
-                float(start_s[best]),
-                float(start_d[best]),
-                float(length[best]),
-            )
-        return Proposals(lat, prof, reference, rollout, scores, terms, best)
+        return scores
+
+    def _evasive_set(
+        self,
+        tables: RouteTables,
+        s0: float,
+        d0: float,
+        width: float,
+        v_move: float,
+        profiles: list[str],
+    ) -> tuple[np.ndarray, list[str], np.ndarray]:
+        """Return the evasive proposals: the lanes beside the ego's, reached in ``evasive_times``.
+
+        Near a junction only a lane that runs the route's way counts (as for the ordinary
+        adjacent targets); the rollout and the drivable-area term judge what the move achieves.
+        """
+        cfg = self.config
+        lane = round(d0 / width) * width if width > 0.0 else 0.0
+        targets = [lane - width, lane + width]
+        if self._near_junction:
+            targets = [d for d in targets if self._lane_alongside(tables, s0, d)]
+        lengths = sorted({max(cfg.evasive_min_length, t * v_move) for t in cfg.evasive_times})
+        combos = [(d, p, m) for d in targets for m in lengths for p in profiles]
+        lat = np.array([c[0] for c in combos], dtype=float)
+        return lat, [c[1] for c in combos], np.array([c[2] for c in combos], dtype=float)
 
     def _track_batch(self, state: np.ndarray, reference: np.ndarray) -> np.ndarray:
         """Roll all proposals out on the bicycle with a batched lateral/longitudinal law."""
@@ -661,4 +775,11 @@ class ExpertPolicy(Policy):
         }
         if out.status.fallback:
             info["fallback"] = out.status.fallback
-        return PolicyOutput(self.tracker.control_tuple(out, state[3]), info=info)
+        control = self.tracker.control_tuple(out, state[3])
+        decel = self.config.emergency_decel
+        if self._emergency and decel is not None and control.brake:
+            hard = replace(self.tracker.actuation, brake_decel=max(decel, 0.0))
+            accel, wheel = hard.to_physical(control.as_array(), float(state[3]))
+            info["emergency"] = f"no safe proposal; braking at {decel:g} m/s^2"
+            return PolicyOutput(accel=float(accel), wheel_angle=float(wheel), info=info)
+        return PolicyOutput(control, info=info)
