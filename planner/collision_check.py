@@ -7,7 +7,9 @@ which the ego's box overlaps an agent's, the agents moved by a forecast of
 the agents' boxes optionally lengthened by a time gap or a headway, the ego optionally driven
 along its route by :func:`along_route`) for the rules of :mod:`planner.guard` to call with
 the controls they compare. :func:`reachable` is the cheap bound that drops agents out of
-reach, :func:`on_lanes` the test that a rollout stays on the observed lanes.
+reach, :func:`on_lanes` the test that a rollout stays on the observed lanes,
+:func:`neighbour_lanes` and :func:`lane_change_steer` the lanes beside the ego and the steer
+of a lane change towards one.
 """
 
 from __future__ import annotations
@@ -130,11 +132,14 @@ def hold_rollout(
     model: KinematicBicycle,
     dt: float = 0.1,
     brake_after: int | None = None,
+    lateral_target: float | None = None,
 ) -> np.ndarray:
     """Roll one control tuple held for ``steps`` from the ego-frame origin, in plain floats.
 
     With ``brake_after`` the control's throttle gives way to a full brake (the same steer)
-    from that step on.
+    from that step on. With ``lateral_target`` the steer is not held but set each step by
+    :func:`lane_change_steer` towards that ego-frame ``y`` (a lane change; the control's
+    throttle or brake is held).
 
     The same arithmetic as :func:`planner.refinement.rollout_batch` (the actuation map per
     step, the bicycle's Euler step; tests check equality), without numpy's per-call overhead on
@@ -164,7 +169,10 @@ def hold_rollout(
         else:
             accel = drive - (a.rolling_decel * fade + a.drag_coeff * v * abs(v))
         accel = min(max(accel, -limit), limit)
-        wheel = control.steer * min(
+        steer = control.steer
+        if lateral_target is not None:
+            steer = lane_change_steer(lateral_target - y, yaw, v, a.lateral_accel_ref)
+        wheel = steer * min(
             a.vehicle.max_wheel_angle, math.atan2(a.lateral_accel_ref * a.vehicle.wheelbase, v * v)
         )
         if v > p.max_speed:
@@ -181,6 +189,46 @@ def hold_rollout(
         )
         out[k + 1] = (x, y, yaw, v)
     return out
+
+
+LANE_CHANGE_OMEGA = 1.5
+"""Natural frequency of :func:`lane_change_steer`'s lateral law [rad/s] (damping 0.9): a 4 m
+move asks for the full steer at first, then counter-steers onto the lane."""
+
+
+def lane_change_steer(error_y: float, yaw: float, speed: float, lateral_accel_ref: float) -> float:
+    """Return the normalised steer that moves the ego ``error_y`` sideways (ego frame).
+
+    A second-order law on the lateral offset: lateral acceleration ``w^2 e - 2 z w v sin(yaw)``
+    (``w`` = :data:`LANE_CHANGE_OMEGA`, ``z`` = 0.9) as a fraction of the actuation map's
+    ``lateral_accel_ref`` (the lateral acceleration of a full steer), clipped to [-1, 1].
+    """
+    omega = LANE_CHANGE_OMEGA
+    wanted = omega * omega * error_y - 1.8 * omega * speed * math.sin(yaw)
+    return min(max(wanted / lateral_accel_ref, -1.0), 1.0)
+
+
+def neighbour_lanes(
+    lanes: np.ndarray, lane_mask: np.ndarray, nearest_m: float = 1.5, farthest_m: float = 6.5
+) -> list[float]:
+    """Return the ego-frame ``y`` of the observed lanes beside the ego, nearest first.
+
+    A lane counts where it runs the ego's way (its heading within about 18 degrees of the
+    ego's) at a point within 10 m of the ego's longitudinal position, with its centreline
+    ``nearest_m`` to ``farthest_m`` to the side; lanes within 1 m of each other count once.
+    """
+    tokens = np.asarray(lanes, dtype=float)
+    valid = np.asarray(lane_mask, dtype=bool) & (tokens[..., 2] > 0.95)
+    valid &= np.abs(tokens[..., 0]) < 10.0
+    found: list[float] = []
+    for m in range(tokens.shape[0]):
+        points = np.flatnonzero(valid[m])
+        if points.size == 0:
+            continue
+        y = float(tokens[m, points[np.argmin(np.abs(tokens[m, points, 0]))], 1])
+        if nearest_m <= abs(y) <= farthest_m and all(abs(y - other) > 1.0 for other in found):
+            found.append(y)
+    return sorted(found, key=abs)
 
 
 def on_lanes(
@@ -258,19 +306,20 @@ def collision_check(
     route: np.ndarray | None = None,
     speed_up: bool = False,
 ):
-    """Return ``check(control, actuation, brake_after=None, gap=True)``, or ``None``.
+    """Return ``check(control, actuation, brake_after=None, gap=True, lateral_target=None)``.
 
     ``check`` holds the control for ``config.steps`` (:func:`hold_rollout`, braking from
-    ``brake_after`` on if given) and returns ``(states, step, agent)``: the rollout with its
-    first collision (:func:`first_collision`) against the agents the ego can reach, moved as
-    ``config.forecast`` says (forecast once, shared by every call), braking agents braking on
-    with ``config.agent_braking``. With ``gap_s`` each agent's box reaches forward by its
-    observed speed times ``gap_s``, and backward by ``headway_m`` plus its speed times
-    ``rear_gap_s`` (``gap=False``: against the
+    ``brake_after`` on if given, steering towards ``lateral_target`` if given) and returns
+    ``(states, step, agent)``: the rollout with its first collision (:func:`first_collision`)
+    against the agents the ego can reach, moved as ``config.forecast`` says (forecast once,
+    shared by every call), braking agents braking on with ``config.agent_braking``. With
+    ``gap_s`` each agent's box reaches forward by its observed speed times ``gap_s``, and
+    backward by ``headway_m`` plus its speed times ``rear_gap_s`` (``gap=False``: against the
     boxes alone, on the same forecast). With ``route`` the ego drives the rollout's speeds
     along the route (:func:`along_route`). With ``speed_up`` (and ``config.agent_braking``,
     the lane forecast) agents that sped up speed up on along their lanes to the lanes' limits
-    (:func:`planner.token_forecast.lane_following`). ``None`` when no agent is within reach.
+    (:func:`planner.token_forecast.lane_following`). ``None`` (instead of ``check``) when no
+    agent is within reach.
     """
     plain_agents = np.asarray(agents, dtype=float)
     agents, shift = plain_agents, None
@@ -326,10 +375,14 @@ def collision_check(
     lengthened = (agents, mask, paths)
 
     def check(
-        control: Control, actuation: ActuationMap, brake_after: int | None = None, gap: bool = True
+        control: Control,
+        actuation: ActuationMap,
+        brake_after: int | None = None,
+        gap: bool = True,
+        lateral_target: float | None = None,
     ):
         states = hold_rollout(
-            control, speed, config.steps, actuation, model, config.dt, brake_after
+            control, speed, config.steps, actuation, model, config.dt, brake_after, lateral_target
         )
         if route is not None:
             states = along_route(states, route)

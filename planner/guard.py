@@ -71,6 +71,8 @@ from planner.collision_check import (
     collision_check,
     escaped_hit,
     hold_rollout,
+    lane_change_steer,
+    neighbour_lanes,
     on_lanes,
 )
 from planner.guard_config import ESCAPE_STEERS, GuardConfig
@@ -139,7 +141,7 @@ def guard_control(
         The control (the planner's when nothing is in the way) and the guard's reason.
     """
     near = collision_check(agents, agent_mask, speed, config, model, lanes, accelerations)
-    guarded, reason = _near_guard(control, near, agents, config, actuation, lanes)
+    guarded, reason = _near_guard(control, near, agents, speed, config, actuation, lanes)
     longer = reason is None and not control.brake
     if longer and config.follow_horizon_s is not None:
         follow = dataclasses.replace(config, horizon_s=config.follow_horizon_s)
@@ -149,6 +151,13 @@ def guard_control(
             agents, mask, speed, follow, model, lanes, accelerations, headway_m=headway
         )
         guarded, reason = _follow_guard(control, check, follow, actuation)
+    changing = lanes is not None and config.lane_change_escape != "off"
+    if changing and reason is not None and guarded.brake and guarded.steer == control.steer:
+        found = _lane_change_out(
+            control, agents, agent_mask, speed, config, actuation, model, lanes, accelerations
+        )
+        if found is not None:
+            guarded, reason = found[0], f"{reason}; but braking does not stop short: {found[1]}"
     if longer and reason is None and config.crossing_horizon_s is not None:
         forecast = config.crossing_forecast if lanes is not None else "cv"
         margin = config.margin_m if config.crossing_margin_m is None else config.crossing_margin_m
@@ -312,10 +321,38 @@ def _follow_guard(
     return control, None
 
 
+def _lane_change_out(
+    control: Control,
+    agents: np.ndarray,
+    agent_mask: np.ndarray,
+    speed: float,
+    config: GuardConfig,
+    actuation: ActuationMap,
+    model: KinematicBicycle,
+    lanes: tuple[np.ndarray, np.ndarray],
+    accelerations: np.ndarray | None,
+) -> tuple[Control, str] | None:
+    """Return a lane change instead of a brake that does not stop short of a leader.
+
+    Over ``config.follow_horizon_s`` (the guard's horizon without it): when the brake still
+    hits a leader (:func:`leaders`, their plain boxes), the first lane change of
+    :func:`_lane_change_escape` that hits no agent at all over that horizon.
+    """
+    horizon = config.follow_horizon_s if config.follow_horizon_s is not None else config.horizon_s
+    longer = dataclasses.replace(config, horizon_s=max(horizon, config.horizon_s))
+    mask = leaders(agents, agent_mask, config.follow_lateral_m)
+    ahead = collision_check(agents, mask, speed, longer, model, lanes, accelerations)
+    if ahead is None or ahead(Control(1, 0.0, control.steer), actuation)[1] is None:
+        return None
+    everyone = collision_check(agents, agent_mask, speed, longer, model, lanes, accelerations)
+    return _lane_change_escape(control, everyone, speed, longer, actuation, lanes)
+
+
 def _near_guard(
     control: Control,
     check,
     agents: np.ndarray,
+    speed: float,
     config: GuardConfig,
     actuation: ActuationMap,
     lanes: tuple[np.ndarray, np.ndarray] | None,
@@ -332,22 +369,58 @@ def _near_guard(
     if not control.brake and hit_stop is None:
         return stop, f"guard: {when}; braking"
     if lanes is not None:
-        steers = sorted(config.escape_steers, key=lambda value: abs(value - control.steer))
-        for steer in steers:
-            tries = [Control(1, 0.0, steer)]
-            if not control.brake:
-                tries.insert(0, Control(0, control.throttle, steer))
-            for candidate in tries:
-                states, hit_escape, _ = check(candidate, actuation)
-                if hit_escape is None and on_lanes(states, *lanes, config.lane_half_width_m):
-                    action = "braking" if candidate.brake else "holding the throttle"
-                    return candidate, f"guard: {when}; {action}, steering {steer:+g}"
+        order = {"first": ("lane", "steer"), "after": ("steer", "lane"), "off": ("steer",)}
+        for kind in order[config.lane_change_escape]:
+            if kind == "lane":
+                found = _lane_change_escape(control, check, speed, config, actuation, lanes)
+                if found is not None:
+                    return found[0], f"guard: {when}; {found[1]}"
+                continue
+            steers = sorted(config.escape_steers, key=lambda value: abs(value - control.steer))
+            for steer in steers:
+                tries = [Control(1, 0.0, steer)]
+                if not control.brake:
+                    tries.insert(0, Control(0, control.throttle, steer))
+                for candidate in tries:
+                    states, hit_escape, _ = check(candidate, actuation)
+                    if hit_escape is None and on_lanes(states, *lanes, config.lane_half_width_m):
+                        action = "braking" if candidate.brake else "holding the throttle"
+                        return candidate, f"guard: {when}; {action}, steering {steer:+g}"
     if not control.brake and hit_stop > hit:
         return stop, f"guard: {when}; braking"
     ahead = agents[agent_stop, _X] > 0
     if not control.brake and config.brake_unavoidable and hit_stop == hit and ahead:
         return stop, f"guard: {when}; braking (unavoidable: a slower impact)"
     return control, None
+
+
+def _lane_change_escape(
+    control: Control,
+    check,
+    speed: float,
+    config: GuardConfig,
+    actuation: ActuationMap,
+    lanes: tuple[np.ndarray, np.ndarray],
+) -> tuple[Control, str] | None:
+    """Return the first lane change (the nearest lane first) that hits nobody, and its words.
+
+    Holding the throttle is tried before braking (unless the held control brakes), as for the
+    escape steers; the steer returned is the lane change's first.
+    """
+    if check is None:
+        return None
+    for target in neighbour_lanes(*lanes):
+        tries = [Control(1, 0.0, 0.0)]
+        if not control.brake:
+            tries.insert(0, Control(0, control.throttle, 0.0))
+        for candidate in tries:
+            states, hit, _ = check(candidate, actuation, lateral_target=target)
+            if hit is None and on_lanes(states, *lanes, config.lane_half_width_m):
+                steer = lane_change_steer(target, 0.0, float(speed), actuation.lateral_accel_ref)
+                action = "braking" if candidate.brake else "holding the throttle"
+                chosen = Control(candidate.brake, candidate.throttle, steer)
+                return chosen, f"{action}, changing to the lane at y = {target:+.1f} m"
+    return None
 
 
 def emergency_brake(

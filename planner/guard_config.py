@@ -12,9 +12,20 @@ import numpy as np
 
 from planner.token_forecast import FORECASTS
 
-ESCAPE_STEERS = tuple(round(0.1 * k, 1) for k in range(-5, 6))
+
+def escape_steers(reach: float) -> tuple[float, ...]:
+    """Return the escape steers from ``-reach`` to ``reach`` by 0.1 (normalised steers)."""
+    count = round(float(reach) * 10)
+    return tuple(round(0.1 * k, 1) for k in range(-count, count + 1))
+
+
+ESCAPE_STEERS = escape_steers(0.5)
 """The guard's default escape steers (``hydranext@escape=off`` drops them): -0.5 to 0.5 by 0.1,
 normalised (at most half the lateral acceleration the actuation map's full steer asks for)."""
+
+
+LANE_CHANGE_ESCAPES = ("off", "after", "first")
+"""When the guard tries a lane change out of a hit (:attr:`GuardConfig.lane_change_escape`)."""
 
 
 @dataclass(frozen=True)
@@ -43,6 +54,14 @@ class GuardConfig:
     lane_half_width_m : float
         How far from the nearest observed lane centreline the ego's centre may be for an
         escape steer to count as on the road [m].
+    lane_change_escape : {"off", "after", "first"}
+        Whether the guard also tries a brisk change to an observed lane beside the ego
+        (:func:`planner.collision_check.neighbour_lanes`; the steer set each step by
+        :func:`planner.collision_check.lane_change_steer`, the throttle held or braking) when
+        braking does not escape a hit: after the held steers of ``escape_steers`` fail, or
+        before them. A held steer escapes for the horizon by the smallest change, which drifts
+        slowly out of the way of a lead that brakes harder than the ego can; the lane change
+        gets out of its way.
     brake_unavoidable : bool
         When neither braking nor an escape steer avoids a hit, brake also if braking hits as
         soon as holding does, provided what the brake hits is ahead of the ego (braking lowers
@@ -138,6 +157,7 @@ class GuardConfig:
     forecast: str = "cv"
     escape_steers: tuple[float, ...] = ESCAPE_STEERS
     lane_half_width_m: float = 2.5
+    lane_change_escape: str = "off"
     brake_unavoidable: bool = True
     follow_horizon_s: float | None = 3.0
     follow_lateral_m: float = 2.0
@@ -160,6 +180,11 @@ class GuardConfig:
         for name in ("crossing_hard_stop", "crossing_speed_up", "brake_unavoidable"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be a bool, got {getattr(self, name)!r}")
+        if self.lane_change_escape not in LANE_CHANGE_ESCAPES:
+            raise ValueError(
+                f"lane_change_escape must be one of {LANE_CHANGE_ESCAPES}, "
+                f"got {self.lane_change_escape!r}"
+            )
         for name in ("forecast", "crossing_forecast"):
             if getattr(self, name) not in FORECASTS:
                 raise ValueError(f"{name} must be one of {FORECASTS}, got {getattr(self, name)!r}")

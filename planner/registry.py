@@ -23,6 +23,7 @@ from planner.branches import ControlDecoderPolicy, DiffusionRandomPolicy, Trajec
 from planner.comfort import ComfortConfig
 from planner.expert import ExpertPolicy
 from planner.guard import ESCAPE_STEERS, GuardConfig
+from planner.guard_config import LANE_CHANGE_ESCAPES, escape_steers
 from planner.hydranext import (
     DiffusionTrajectoryPolicy,
     HydraNeXtConfig,
@@ -98,6 +99,19 @@ def _number_or_off(unit: str) -> Callable[[str], float | None]:
 _seconds_or_off = _number_or_off("seconds")
 _metres_or_off = _number_or_off("metres")
 _speed_or_off = _number_or_off("m/s")
+
+
+def _escape_reach(value: str) -> float:
+    reach = float(value)
+    if not 0.1 <= reach <= 1.0 or abs(round(reach * 10) - reach * 10) > 1e-9:
+        raise ValueError("must be a multiple of 0.1 from 0.1 to 1")
+    return reach
+
+
+def _lane_change_when(value: str) -> str:
+    if value not in LANE_CHANGE_ESCAPES:
+        raise ValueError(f"must be one of {', '.join(LANE_CHANGE_ESCAPES)}")
+    return value
 
 
 def _checkpoint_dir(value: str) -> str:
@@ -221,6 +235,23 @@ VARIANT_KEYS: dict[str, VariantKey] = {
             lambda on: ESCAPE_STEERS if on else (),
         ),
         "the guard steers out of a hit that braking cannot escape: on or off (needs the guard)",
+    ),
+    "escape_steer": VariantKey(
+        _escape_reach,
+        _guard_field(
+            "escape_steers",
+            "the escape steer is part of the guard, which is off",
+            escape_steers,
+        ),
+        "the largest escape steer (normalised, 0.1 to 1; the steers run from -S to S by 0.1)",
+    ),
+    "escape_change": VariantKey(
+        _lane_change_when,
+        _guard_field(
+            "lane_change_escape", "the lane-change escape is part of the guard, which is off"
+        ),
+        "the guard's lane change out of a hit braking cannot escape: off, after (the escape "
+        "steers) or first",
     ),
     "escape_lane": VariantKey(
         float,

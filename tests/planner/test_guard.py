@@ -10,7 +10,14 @@ import pytest
 
 from dynamics import Control
 from dynamics.geometry import boxes_overlap
-from planner.collision_check import along_route, first_collision, hold_rollout, on_lanes
+from planner.collision_check import (
+    along_route,
+    first_collision,
+    hold_rollout,
+    lane_change_steer,
+    neighbour_lanes,
+    on_lanes,
+)
 from planner.guard import (
     ESCAPE_STEERS,
     GuardConfig,
@@ -787,3 +794,79 @@ def test_a_held_crossing_brake_does_not_wait_for_the_last_moment_again():
     ) == (cruise, None)
     with pytest.raises(ValueError, match="crossing_hold_speed"):
         GuardConfig(crossing_hold_speed=-1.0)
+
+
+def test_neighbour_lanes_are_the_lanes_beside_the_ego_running_its_way():
+    lanes, mask = lane_tokens(0.0, -4.0, 4.0, -8.0, 12.0)
+    oncoming, oncoming_mask = lane_tokens(-7.5)
+    oncoming[..., LANE_FEATURES.index("cos_yaw")] = -1.0
+    tokens = np.concatenate([lanes, oncoming])
+    valid = np.concatenate([mask, oncoming_mask])
+    # not its own lane, not the oncoming one (nor the -8 lane hidden by it: counted once),
+    # not one 12 m away; the nearest first
+    assert neighbour_lanes(tokens, valid) == [-4.0, 4.0]
+    # a lane that ends behind the ego does not count
+    valid[1, :] = False
+    valid[1, :3] = True  # x = -20 .. -10
+    assert neighbour_lanes(tokens, valid) == [4.0]
+
+
+def test_the_lane_change_rollout_settles_on_the_target_lane_within_the_steer_limit():
+    speed = 25.0
+    states = hold_rollout(Control(0, 0.3, 0.0), speed, 50, ACTUATION, BICYCLE, lateral_target=-4.0)
+    assert abs(states[-1, 1] + 4.0) < 0.2 and abs(states[-1, 2]) < 0.02
+    assert states[:, 1].min() > -4.0 - 0.3  # no more than a small overshoot
+    # the steer law asks for the full steer at first, towards the target, and then less
+    assert lane_change_steer(-4.0, 0.0, speed, ACTUATION.lateral_accel_ref) == -1.0
+    assert lane_change_steer(4.0, 0.0, speed, ACTUATION.lateral_accel_ref) == 1.0
+    assert abs(lane_change_steer(0.0, -0.05, speed, ACTUATION.lateral_accel_ref)) < 1.0
+    # lateral acceleration from the rollout (finite differences of the heading) within the
+    # actuation map's full-steer reference, 6 m/s^2 (plus the Euler step's rounding)
+    yaw_rate = np.diff(states[:, 2]) / 0.1
+    assert np.abs(states[1:, 3] * yaw_rate).max() <= ACTUATION.lateral_accel_ref * 1.05
+
+
+# the ego at 25 m/s, a lead 16 m ahead at 21 m/s braking at 6 m/s^2 to a stop, harder than the
+# ego can (it is hit within 3 s however the ego brakes); the lane on the left is free
+HARD_BRAKER = agent_row(16.0, 0.0, vx=21.0)[None]
+HARD_BRAKE = np.array([-6.0])
+
+
+def test_the_guard_changes_lanes_when_braking_does_not_stop_short_of_the_leader():
+    cruise = Control(0, 0.3, 0.0)
+    lanes = lane_tokens(0.0, -4.0)
+    args = (HARD_BRAKER, np.array([True]), 25.0)
+    braking = GuardConfig()  # the default: off
+    control, reason = guard_control(cruise, *args, braking, ACTUATION, BICYCLE, lanes, HARD_BRAKE)
+    assert control.brake and control.steer == 0.0
+    for when in ("after", "first"):
+        config = GuardConfig(lane_change_escape=when)
+        control, reason = guard_control(
+            cruise, *args, config, ACTUATION, BICYCLE, lanes, HARD_BRAKE
+        )
+        assert control.steer < -0.5 and "changing to the lane at y = -4.0 m" in reason
+    # a car level with the ego in that lane: no lane change, the brake
+    beside = np.concatenate([HARD_BRAKER, agent_row(0.0, -4.0, vx=25.0)[None]])
+    config = GuardConfig(lane_change_escape="after")
+    control, reason = guard_control(
+        cruise,
+        beside,
+        np.array([True, True]),
+        25.0,
+        config,
+        ACTUATION,
+        BICYCLE,
+        lanes,
+        np.array([-6.0, 0.0]),
+    )
+    assert control.brake and "changing" not in reason
+    # a lead that braking does stop short of (it brakes at 2 m/s^2): the brake, no lane change
+    control, reason = guard_control(
+        cruise, *args, config, ACTUATION, BICYCLE, lanes, np.array([-2.0])
+    )
+    assert reason is None or "changing" not in reason
+
+
+def test_bad_lane_change_escape_is_named():
+    with pytest.raises(ValueError, match="lane_change_escape.*'sometimes'"):
+        GuardConfig(lane_change_escape="sometimes")

@@ -39,6 +39,10 @@ def test_variant_settings_reach_the_planner():
         ("imitation", 1.0),
     )
     assert make_policy("hydranext@escape_lane=1.5").config.guard.lane_half_width_m == 1.5
+    steers = make_policy("hydranext@escape_steer=0.8").config.guard.escape_steers
+    assert steers[0] == -0.8 and steers[-1] == 0.8 and len(steers) == 17
+    assert policy.config.guard.lane_change_escape == "off"
+    assert make_policy("hydranext@escape_change=first").config.guard.lane_change_escape == "first"
     assert policy.config.guard.brake_unavoidable
     assert make_policy("hydranext@guard_horizon=2").config.guard.horizon_s == 2.0
     assert not make_policy("hydranext@unavoidable=off").config.guard.brake_unavoidable
@@ -132,6 +136,9 @@ def test_learned_policies_are_versioned_by_the_checkpoint_and_config(tmp_path):
         ("hydranext@w_progress=-1", r"'w_progress'.*'-1' \(score_overrides: the weight of"),
         ("hydranext@escape_lane=0", r"'escape_lane'.*'0' \(lane_half_width_m must be positive"),
         ("hydranext@guard=off,escape_lane=1", "part of the guard"),
+        ("hydranext@escape_steer=1.5", r"'escape_steer'.*'1.5' \(must be a multiple of 0.1"),
+        ("hydranext@escape_steer=0.25", r"'escape_steer'.*'0.25'"),
+        ("hydranext@escape_change=always", r"'escape_change'.*'always' \(must be one of off"),
         ("hydranext@tau=1,tau=2", "given twice"),
         ("hydranext@", "empty variant"),
         ("hydranext@n", "bad variant setting"),
