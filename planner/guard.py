@@ -440,7 +440,9 @@ def emergency_brake(
     steer) are held for ``emergency_horizon_s`` through the same rollout as the guard's, the
     agents forecast as ``config.forecast`` says. The harder brake is chosen only when the
     ordinary one hits an agent and the harder one hits nobody, or hits later (a follower that
-    would hit the ego sooner under the harder brake keeps the ordinary one).
+    would hit the ego sooner under the harder brake keeps the ordinary one); with
+    ``config.emergency_unavoidable`` also when both hit at the same step and what the harder
+    one hits is ahead of the ego (the impact is slower).
 
     Parameters
     ----------
@@ -468,12 +470,43 @@ def emergency_brake(
     found = escaped_hit(
         brake, brake, actuation, hard, agents, agent_mask, speed, long, model, lanes, accelerations
     )
+    why = ""
+    if found is None and config.emergency_unavoidable:
+        found = _hit_as_soon_ahead(
+            brake, actuation, hard, agents, agent_mask, speed, long, model, lanes, accelerations
+        )
+        why = " (unavoidable: a slower impact)"
     if found is None:
         return None
     return (
         f"emergency: a {actuation.brake_decel:g} m/s^2 brake hits agent {found[1]} in "
-        f"{found[0] * long.dt:.1f} s; braking at {config.emergency_decel:g} m/s^2"
+        f"{found[0] * long.dt:.1f} s; braking at {config.emergency_decel:g} m/s^2{why}"
     )
+
+
+def _hit_as_soon_ahead(
+    brake: Control,
+    actuation: ActuationMap,
+    hard: ActuationMap,
+    agents: np.ndarray,
+    agent_mask: np.ndarray,
+    speed: float,
+    config: GuardConfig,
+    model: KinematicBicycle,
+    lanes: tuple[np.ndarray, np.ndarray] | None,
+    accelerations: np.ndarray | None,
+) -> tuple[int, int] | None:
+    """Return ``(step, agent)`` when both brakes hit at the same step an agent ahead of the ego."""
+    check = collision_check(agents, agent_mask, speed, config, model, lanes, accelerations)
+    if check is None:
+        return None
+    _, hit, agent = check(brake, actuation)
+    if hit is None:
+        return None
+    _, hit_hard, agent_hard = check(brake, hard)
+    if hit_hard != hit or agents[agent_hard, _X] <= 0:
+        return None
+    return hit, agent
 
 
 def emergency_accel(speed: float, config: GuardConfig, actuation: ActuationMap) -> float:

@@ -45,6 +45,12 @@ class GuardConfig:
         the default is highway-env's acceleration limit. ``None`` turns the emergency brake off.
     emergency_horizon_s : float
         How long the brakes are held when the emergency brake compares them [s].
+    emergency_unavoidable : bool
+        Brake at ``emergency_decel`` also when both brakes hit at the same step and what the
+        harder one hits is ahead of the ego: the impact is slower (as ``brake_unavoidable`` for
+        the ordinary brake). Off: only when the harder brake hits later or not at all (on:
+        the dense highway's validation seeds 94 -> 96 %, +2.0 DS [-0.0, +6.0], and 119 of 120
+        suite validation episodes unchanged).
     forecast : {"cv", "lane"}
         How the agents move over the horizon (:mod:`planner.token_forecast`): their observed
         velocity, or along the observed lane they drive on.
@@ -158,6 +164,7 @@ class GuardConfig:
     escape_steers: tuple[float, ...] = ESCAPE_STEERS
     lane_half_width_m: float = 2.5
     lane_change_escape: str = "off"
+    emergency_unavoidable: bool = True
     brake_unavoidable: bool = True
     follow_horizon_s: float | None = 3.0
     follow_lateral_m: float = 2.0
@@ -177,7 +184,8 @@ class GuardConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.agent_braking, bool):
             raise ValueError(f"agent_braking must be a bool, got {self.agent_braking!r}")
-        for name in ("crossing_hard_stop", "crossing_speed_up", "brake_unavoidable"):
+        bools = ("crossing_hard_stop", "crossing_speed_up", "brake_unavoidable")
+        for name in (*bools, "emergency_unavoidable"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be a bool, got {getattr(self, name)!r}")
         if self.lane_change_escape not in LANE_CHANGE_ESCAPES:

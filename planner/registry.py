@@ -227,6 +227,13 @@ VARIANT_KEYS: dict[str, VariantKey] = {
         ),
         "the guard's 5 m/s^2 emergency brake: on or off (needs the guard)",
     ),
+    "emergency_unavoidable": VariantKey(
+        _on_off,
+        _guard_field(
+            "emergency_unavoidable", "the emergency brake is part of the guard, which is off"
+        ),
+        "the emergency brake also into a hit ahead that it only slows: on or off",
+    ),
     "escape": VariantKey(
         _on_off,
         _guard_field(

@@ -277,9 +277,17 @@ def test_emergency_brake_only_when_the_ordinary_brake_hits_and_the_hard_one_does
     # far enough for 4 m/s^2 within the horizon: no emergency
     far = agent_row(contact + soft + 1.0, 0.0)[None]
     assert emergency_brake(brake, far, np.array([True]), 25.0, cfg, ACTUATION, BICYCLE) is None
-    # so close that even 5 m/s^2 hits as soon: nothing gained, the ordinary brake stays
+    # so close that even 5 m/s^2 hits as soon: the ordinary brake stays, unless the emergency
+    # brake is to slow an unavoidable impact ahead (and never one from behind)
     near = agent_row(contact + 1.0, 0.0)[None]
-    assert emergency_brake(brake, near, np.array([True]), 25.0, cfg, ACTUATION, BICYCLE) is None
+    plain = GuardConfig(emergency_unavoidable=False)
+    assert emergency_brake(brake, near, np.array([True]), 25.0, plain, ACTUATION, BICYCLE) is None
+    slower = GuardConfig()  # emergency_unavoidable, the default
+    reason = emergency_brake(brake, near, np.array([True]), 25.0, slower, ACTUATION, BICYCLE)
+    assert reason is not None and "unavoidable" in reason
+    behind = agent_row(-(contact + 1.0), 0.0, vx=35.0)[None]
+    mask = np.array([True])
+    assert emergency_brake(brake, behind, mask, 25.0, slower, ACTUATION, BICYCLE) is None
     # a control that does not brake, or the emergency brake off: never
     cruise = Control(0, 0.3, 0.0)
     assert emergency_brake(cruise, between, np.array([True]), 25.0, cfg, ACTUATION, BICYCLE) is None
