@@ -261,37 +261,6 @@ def on_lanes(
     return bool((distance <= half_width).all())
 
 
-def escaped_hit(
-    held: Control,
-    alternative: Control,
-    held_map: ActuationMap,
-    alternative_map: ActuationMap,
-    agents: np.ndarray,
-    agent_mask: np.ndarray,
-    speed: float,
-    config: GuardConfig,
-    model: KinematicBicycle,
-    lanes: tuple[np.ndarray, np.ndarray] | None = None,
-    accelerations: np.ndarray | None = None,
-) -> tuple[int, int] | None:
-    """Return ``(step, agent)`` of the hit of holding ``held`` when ``alternative`` avoids it.
-
-    Both are held for ``config.steps`` through their actuation maps, against the agents as
-    ``config.forecast`` moves them; ``None`` when ``held`` hits nobody, or ``alternative``
-    hits someone as soon or sooner.
-    """
-    check = collision_check(agents, agent_mask, speed, config, model, lanes, accelerations)
-    if check is None:
-        return None
-    _, hit, agent = check(held, held_map)
-    if hit is None:
-        return None
-    _, hit_alternative, _ = check(alternative, alternative_map)
-    if hit_alternative is not None and hit_alternative <= hit:
-        return None
-    return hit, agent
-
-
 def collision_check(
     agents: np.ndarray,
     agent_mask: np.ndarray,

@@ -69,7 +69,6 @@ import numpy as np
 from dynamics import ActuationMap, Control, KinematicBicycle
 from planner.collision_check import (
     collision_check,
-    escaped_hit,
     hold_rollout,
     lane_change_steer,
     neighbour_lanes,
@@ -467,46 +466,23 @@ def emergency_brake(
     long = dataclasses.replace(config, horizon_s=config.emergency_horizon_s)
     brake = Control(1, 0.0, control.steer)
     hard = dataclasses.replace(actuation, brake_decel=config.emergency_decel)
-    found = escaped_hit(
-        brake, brake, actuation, hard, agents, agent_mask, speed, long, model, lanes, accelerations
-    )
-    why = ""
-    if found is None and config.emergency_unavoidable:
-        found = _hit_as_soon_ahead(
-            brake, actuation, hard, agents, agent_mask, speed, long, model, lanes, accelerations
-        )
-        why = " (unavoidable: a slower impact)"
-    if found is None:
-        return None
-    return (
-        f"emergency: a {actuation.brake_decel:g} m/s^2 brake hits agent {found[1]} in "
-        f"{found[0] * long.dt:.1f} s; braking at {config.emergency_decel:g} m/s^2{why}"
-    )
-
-
-def _hit_as_soon_ahead(
-    brake: Control,
-    actuation: ActuationMap,
-    hard: ActuationMap,
-    agents: np.ndarray,
-    agent_mask: np.ndarray,
-    speed: float,
-    config: GuardConfig,
-    model: KinematicBicycle,
-    lanes: tuple[np.ndarray, np.ndarray] | None,
-    accelerations: np.ndarray | None,
-) -> tuple[int, int] | None:
-    """Return ``(step, agent)`` when both brakes hit at the same step an agent ahead of the ego."""
-    check = collision_check(agents, agent_mask, speed, config, model, lanes, accelerations)
+    check = collision_check(agents, agent_mask, speed, long, model, lanes, accelerations)
     if check is None:
         return None
     _, hit, agent = check(brake, actuation)
     if hit is None:
         return None
     _, hit_hard, agent_hard = check(brake, hard)
-    if hit_hard != hit or agents[agent_hard, _X] <= 0:
-        return None
-    return hit, agent
+    why = ""
+    if hit_hard is not None and hit_hard <= hit:
+        ahead = agents[agent_hard, _X] > 0
+        if not (config.emergency_unavoidable and hit_hard == hit and ahead):
+            return None  # nothing gained, or a follower hits the ego sooner
+        why = " (unavoidable: a slower impact)"
+    return (
+        f"emergency: a {actuation.brake_decel:g} m/s^2 brake hits agent {agent} in "
+        f"{hit * long.dt:.1f} s; braking at {config.emergency_decel:g} m/s^2{why}"
+    )
 
 
 def emergency_accel(speed: float, config: GuardConfig, actuation: ActuationMap) -> float:
