@@ -123,6 +123,20 @@ class ExpertConfig:
     tracker: str = "lqr"
     junction: JunctionConfig = field(default_factory=JunctionConfig)
 
+    def __post_init__(self) -> None:
+        times = self.evasive_times
+        if not isinstance(times, tuple) or not all(
+            isinstance(t, (int, float)) and math.isfinite(t) and t > 0 for t in times
+        ):
+            raise ValueError(f"evasive_times must be a tuple of positive seconds, got {times!r}")
+        if not (math.isfinite(self.evasive_min_length) and self.evasive_min_length > 0):
+            raise ValueError(
+                f"evasive_min_length must be positive, got {self.evasive_min_length!r}"
+            )
+        decel = self.emergency_decel
+        if decel is not None and not (math.isfinite(decel) and decel > 0):
+            raise ValueError(f"emergency_decel must be positive or None, got {decel!r}")
+
 
 @dataclass(frozen=True)
 class _PlanInputs:

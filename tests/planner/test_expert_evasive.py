@@ -3,6 +3,7 @@
 from dataclasses import replace
 
 import numpy as np
+import pytest
 from highway_env.vehicle.kinematics import Vehicle
 
 from dynamics import ActuationMap, VehicleParams
@@ -85,3 +86,18 @@ def test_with_no_lane_to_move_to_it_brakes_at_the_emergency_deceleration():
     )
     assert not emergency_off.any()
     assert accels_off.min() >= -4.0 - 1e-9
+
+
+@pytest.mark.parametrize(
+    "kwargs, named",
+    [
+        ({"evasive_times": (1.0, -1.0)}, "evasive_times"),
+        ({"evasive_times": [1.0]}, "evasive_times"),
+        ({"evasive_min_length": 0.0}, "evasive_min_length"),
+        ({"emergency_decel": 0.0}, "emergency_decel"),
+        ({"emergency_decel": float("nan")}, "emergency_decel"),
+    ],
+)
+def test_bad_evasive_settings_are_named(kwargs, named):
+    with pytest.raises(ValueError, match=named):
+        ExpertConfig(**kwargs)
