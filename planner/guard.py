@@ -475,7 +475,7 @@ def emergency_brake(
     _, hit_hard, agent_hard = check(brake, hard)
     why = ""
     if hit_hard is not None and hit_hard <= hit:
-        ahead = agents[agent_hard, _X] > 0
+        ahead = leaders(agents, agent_mask, config.follow_lateral_m)[agent_hard]
         if not (config.emergency_unavoidable and hit_hard == hit and ahead):
             return None  # nothing gained, or a follower hits the ego sooner
         why = " (unavoidable: a slower impact)"

@@ -47,10 +47,9 @@ class GuardConfig:
         How long the brakes are held when the emergency brake compares them [s].
     emergency_unavoidable : bool
         Brake at ``emergency_decel`` also when both brakes hit at the same step and what the
-        harder one hits is ahead of the ego: the impact is slower (as ``brake_unavoidable`` for
-        the ordinary brake). Off: only when the harder brake hits later or not at all (on:
-        the dense highway's validation seeds 94 -> 96 %, +2.0 DS [-0.0, +6.0], and 119 of 120
-        suite validation episodes unchanged).
+        harder one hits is a leader (ahead in the ego's way, driving its way,
+        ``follow_lateral_m``): the impact is slower. Off: only when the harder brake hits
+        later or not at all.
     forecast : {"cv", "lane"}
         How the agents move over the horizon (:mod:`planner.token_forecast`): their observed
         velocity, or along the observed lane they drive on.

@@ -288,6 +288,10 @@ def test_emergency_brake_only_when_the_ordinary_brake_hits_and_the_hard_one_does
     behind = agent_row(-(contact + 1.0), 0.0, vx=35.0)[None]
     mask = np.array([True])
     assert emergency_brake(brake, behind, mask, 25.0, slower, ACTUATION, BICYCLE) is None
+    # nor one that crosses the ego's way ahead (the harder brake meets it no slower)
+    crossing = agent_row(contact + 1.0, 0.0, yaw=math.pi / 2)[None]
+    assert emergency_brake(brake, crossing, mask, 25.0, plain, ACTUATION, BICYCLE) is None
+    assert emergency_brake(brake, crossing, mask, 25.0, slower, ACTUATION, BICYCLE) is None
     # a control that does not brake, or the emergency brake off: never
     cruise = Control(0, 0.3, 0.0)
     assert emergency_brake(cruise, between, np.array([True]), 25.0, cfg, ACTUATION, BICYCLE) is None
