@@ -54,9 +54,17 @@ The emergency brake (:func:`emergency_brake`) decides how hard a brake is: the a
 ``brake = 1`` decelerates at 4 m/s^2, inside the comfort bound the learned decoders were trained
 with, while the vehicle (and highway-env's ``ContinuousAction``) can decelerate at 5 m/s^2. When
 the planner or the guard brakes and a brake at 4 m/s^2 held for ``emergency_horizon_s`` still
-hits an agent, but one at ``emergency_decel`` hits later or not at all, the step brakes at
+hits an agent, but one at ``emergency_decel`` hits later or not at all (or, with
+``emergency_unavoidable``, hits a leader as soon, but slower), the step brakes at
 ``emergency_decel``. It lives here, not in the actuation map, so that the control tuples (and the
 labels the decoders learned) keep their meaning.
+
+A lane change out of a leader (``GuardConfig.lane_change_escape``, off by default): when the
+brake of the checks above does not stop short of a leader within the leaders' horizon, the guard
+tries a change to each observed lane beside the ego, steered each step towards its centreline
+(:func:`planner.collision_check.lane_change_steer`), and takes the first that hits no agent
+over that horizon; the held steers of ``escape_steers`` move the ego out of a lead's way too
+slowly when the lead brakes harder than the ego can.
 """
 
 from __future__ import annotations
@@ -441,7 +449,8 @@ def emergency_brake(
     ordinary one hits an agent and the harder one hits nobody, or hits later (a follower that
     would hit the ego sooner under the harder brake keeps the ordinary one); with
     ``config.emergency_unavoidable`` also when both hit at the same step and what the harder
-    one hits is ahead of the ego (the impact is slower).
+    one hits is a leader (:func:`leaders`: ahead in the ego's way, driving its way), whom the
+    harder brake meets slower.
 
     Parameters
     ----------
