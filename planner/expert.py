@@ -234,7 +234,6 @@ class ExpertPolicy(Policy):
         self._feedforward = bool(getattr(self.tracker, "acceleration_feedforward", False))
         self._near_junction = False
         self._line: float | None = None
-        self._emergency = False
 
     def reset(self, context: EpisodeContext) -> None:
         """Forget the previous plan."""
@@ -246,7 +245,6 @@ class ExpertPolicy(Policy):
         self.junction.reset()
         self._near_junction = False
         self._line = None
-        self._emergency = False
 
     # ------------------------------------------------------------------ geometry
     def _route_tables(self, route) -> RouteTables:
@@ -376,8 +374,7 @@ class ExpertPolicy(Policy):
                     terms = {k: np.concatenate([terms[k], e_terms[k]]) for k in terms}
                     scores = np.concatenate([scores, e_scores])
         is_stop = np.array([p == "stop" for p in prof])
-        self._emergency = bool(scores.max() <= 0.0)
-        if self._emergency:
+        if scores.max() <= 0.0:
             # nothing safe: brake (PDM's emergency brake) on the drivable path that hits
             # latest, when equal the one driven last step (a lane change under way goes on),
             # then the nearest
@@ -791,8 +788,9 @@ class ExpertPolicy(Policy):
             info["fallback"] = out.status.fallback
         control = self.tracker.control_tuple(out, state[3])
         decel = self.config.emergency_decel
-        if self._emergency and decel is not None and control.brake:
-            hard = replace(self.tracker.actuation, brake_decel=max(decel, 0.0))
+        nothing_safe = proposals.scores.max() <= 0.0
+        if nothing_safe and decel is not None and control.brake:
+            hard = replace(self.tracker.actuation, brake_decel=decel)
             accel, wheel = hard.to_physical(control.as_array(), float(state[3]))
             info["emergency"] = f"no safe proposal; braking at {decel:g} m/s^2"
             return PolicyOutput(accel=float(accel), wheel_angle=float(wheel), info=info)

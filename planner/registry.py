@@ -23,7 +23,7 @@ from planner.branches import ControlDecoderPolicy, DiffusionRandomPolicy, Trajec
 from planner.comfort import ComfortConfig
 from planner.expert import ExpertPolicy
 from planner.guard import ESCAPE_STEERS, GuardConfig
-from planner.guard_config import LANE_CHANGE_ESCAPES, escape_steers
+from planner.guard_config import escape_steers
 from planner.hydranext import (
     DiffusionTrajectoryPolicy,
     HydraNeXtConfig,
@@ -106,12 +106,6 @@ def _escape_reach(value: str) -> float:
     if not 0.1 <= reach <= 1.0 or abs(round(reach * 10) - reach * 10) > 1e-9:
         raise ValueError("must be a multiple of 0.1 from 0.1 to 1")
     return reach
-
-
-def _lane_change_when(value: str) -> str:
-    if value not in LANE_CHANGE_ESCAPES:
-        raise ValueError(f"must be one of {', '.join(LANE_CHANGE_ESCAPES)}")
-    return value
 
 
 def _checkpoint_dir(value: str) -> str:
@@ -253,7 +247,7 @@ VARIANT_KEYS: dict[str, VariantKey] = {
         "the largest escape steer (normalised, 0.1 to 1; the steers run from -S to S by 0.1)",
     ),
     "escape_change": VariantKey(
-        _lane_change_when,
+        str,
         _guard_field(
             "lane_change_escape", "the lane-change escape is part of the guard, which is off"
         ),

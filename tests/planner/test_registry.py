@@ -138,7 +138,10 @@ def test_learned_policies_are_versioned_by_the_checkpoint_and_config(tmp_path):
         ("hydranext@guard=off,escape_lane=1", "part of the guard"),
         ("hydranext@escape_steer=1.5", r"'escape_steer'.*'1.5' \(must be a multiple of 0.1"),
         ("hydranext@escape_steer=0.25", r"'escape_steer'.*'0.25'"),
-        ("hydranext@escape_change=always", r"'escape_change'.*'always' \(must be one of off"),
+        (
+            "hydranext@escape_change=always",
+            r"'escape_change'.*'always' \(lane_change_escape must be one of \('off', 'after'",
+        ),
         ("hydranext@tau=1,tau=2", "given twice"),
         ("hydranext@", "empty variant"),
         ("hydranext@n", "bad variant setting"),
