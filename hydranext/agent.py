@@ -20,7 +20,8 @@ raises a ``ValueError`` naming the config key and the value to set otherwise; it
 nothing in the environment's behaviour. It builds the ego's route as the harness does
 (:func:`sim.scenarios.stock.route_for`: the destination highway-env plans, the exit, or the
 road ahead) and attaches what the privileged policies read (``route``, ``ego``,
-``conflict_zone_s``) to the unwrapped environment. Each :meth:`Agent.act` observes the road
+``conflict_zone_s``: an intersection's box, :func:`sim.scenarios.stock.junction_zone`) to
+the unwrapped environment. Each :meth:`Agent.act` observes the road
 with the project's observation builder, asks the policy and returns the action array.
 
 highway-env's traffic reads ``target_speed`` of the ego when it judges a lane change next to
@@ -41,7 +42,7 @@ from planner.registry import make_policy
 from sim.observation import ObservationBuilder
 from sim.policy import EpisodeContext, Policy, PolicyOutput
 from sim.scenarios.base import validate_frequencies
-from sim.scenarios.stock import ACTION_CONFIG, POLICY_FREQUENCY, route_for
+from sim.scenarios.stock import ACTION_CONFIG, POLICY_FREQUENCY, junction_zone, route_for
 from sim.scenarios.stock_ids import DEFAULT_TIME_LIMIT_S
 
 
@@ -125,7 +126,7 @@ class Agent:
         if not hasattr(core, "ego"):
             core.ego = core.vehicle  # the privileged policies read env.ego
         if not hasattr(core, "conflict_zone_s"):
-            core.conflict_zone_s = None
+            core.conflict_zone_s = junction_zone(env_id, route)
         self._env = core
         self._builder = ObservationBuilder()
         self._context = EpisodeContext(env_id, route, 1.0 / POLICY_FREQUENCY, int(seed), env=core)

@@ -48,10 +48,11 @@ ARRIVAL_RUNOUT_S = FUTURE_STEPS * POLICY_DT
 becomes a sample only with this much logged future, so without it the last 3 s before the goal
 (the roundabout's exit turn) are never in the data. Stock environments get it too."""
 
-STOCK_DURATION_S: dict[str, float] = {"roundabout": 25.0}
+STOCK_DURATION_S: dict[str, float] = {"roundabout": 25.0, "intersection": 25.0}
 """Stock families collected with a longer ``duration`` than highway-env's [s]: roundabout-v0's
 11 s ends every episode of a driver that yields before it leaves the ring (the expert needs
-13-16 s), so its exit would never be in the data."""
+13-16 s), so its exit would never be in the data; intersection-v1's 13 s leave about a second
+over the expert's 11.7 s drive to the goal on an empty road, so any wait for a gap ends it."""
 
 
 @dataclass(frozen=True)

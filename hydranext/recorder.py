@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from dynamics import Control
+from dynamics import ActuationMap, Control
 from dynamics.frames import world_to_ego
 from learned.schema import (
     CTRL_DT,
@@ -106,7 +106,9 @@ class RecordingPolicy(Policy):
     Parameters
     ----------
     policy : Policy
-        The (privileged) driver whose clean controls are the labels.
+        The (privileged) driver whose clean controls are the labels; a physical command (the
+        expert's emergency brake) is applied as it is and labelled by the actuation map's
+        inverse (``to_control_tuple``: a full brake with the same steer).
     perturbation : PerturbationConfig
         Burst statistics.
     seed : int
@@ -120,6 +122,7 @@ class RecordingPolicy(Policy):
         self.perturbation = perturbation
         self.seed = int(seed)
         self.label_builder = ObservationBuilder(LABEL_LANES)
+        self.actuation = ActuationMap()
         self.log = EpisodeLog()
 
     def reset(self, context: EpisodeContext) -> None:
@@ -145,7 +148,12 @@ class RecordingPolicy(Policy):
     def act(self, observation: Observation, context: EpisodeContext) -> PolicyOutput:
         """Ask the driver, record, and return the (possibly perturbed) control."""
         out = self.policy.act(observation, context)
-        clean = out.control.as_array()
+        if out.control is None:
+            # a physical command (the expert's emergency brake): labelled as the tuple it maps to
+            speed = float(observation.ego_state[3])
+            clean = self.actuation.to_control_tuple(out.accel, out.wheel_angle, speed)
+        else:
+            clean = out.control.as_array()
         if self._burst_left == 0 and self.rng.random() < self.perturbation.burst_rate * context.dt:
             self._start_burst(context.dt)
         perturbed = self._burst_left > 0
@@ -156,6 +164,8 @@ class RecordingPolicy(Policy):
             steer = float(np.clip(clean[2] + self._offset[1], -1.0, 1.0))
             applied = Control(0 if throttle > 0 else int(clean[0]), throttle, steer)
         self._record(observation, context, clean, perturbed)
+        if applied is None:
+            return PolicyOutput(accel=out.accel, wheel_angle=out.wheel_angle, info=out.info)
         return PolicyOutput(applied, info=out.info)
 
     def _record(self, observation, context, clean, perturbed) -> None:

@@ -29,7 +29,27 @@ privileged policies what the project's scenarios give them, and changes as littl
   ``IDMVehicle``), which changed every later episode in the same process, stock or not (the
   expert crashed at merge-v0 after an intersection episode and arrived without one); there
   the traffic is a private subclass of the configured class (:func:`private_traffic_class`,
-  the same name and behaviour), so the parameters stay the intersection's.
+  the same name and behaviour), so the parameters stay the intersection's;
+- highway-env's intersection tries to spawn a car after every ``step``, with probability
+  ``spawn_probability``, i.e. once per policy period: its traffic flow scales with the policy
+  frequency. It was designed at highway-env's default of 1 Hz; at the project's 10 Hz it tried
+  ten times a second, and every entry filled up with cars 15 m apart (the spawn's minimum
+  spacing). Here the attempt runs once per ``spawn_period_s`` of simulated time (1 s, the
+  stock policy period, by default; 0.1 gives the old per-step rate at 10 Hz);
+- highway-env's intersection traffic gives way by ``RegulatedRoad``'s rule (a vehicle whose
+  constant-speed prediction overlaps a higher-priority one's gets ``target_speed = 0`` for half
+  a second), which reacts late and releases early: with the ego parked 35 m before the box, its
+  traffic collided on its own in 18 and stood still inside the box for 5 s or more in 16 of 50
+  seeds (25 s each). With ``yielding_traffic`` (on by default) the traffic is the project's
+  junction traffic instead (:class:`~sim.scenarios.yielding.IntersectionJunctionVehicle`, the
+  same intersection IDM parameters, with the path-aware give-way of the project's junctions;
+  the road rule is off), and the ego carries its route as ``path`` so that the traffic sees
+  where it goes. The spawns, their routes and speeds are the environment's own;
+  ``yielding_traffic=false`` restores highway-env's traffic (and ``other_vehicles_type``);
+- the intersection's route crosses the box on lanes of the lowest priority: the route's lane
+  from an ``ir*`` to an ``il*`` node is its conflict zone (``conflict_zone_s``, as on the
+  project's junctions), where failures to yield are checked and the expert's gap acceptance
+  decides.
 
 Environments that cannot be driven this way raise a ``ValueError`` that says why
 (:data:`UNSUPPORTED`).
@@ -61,12 +81,29 @@ from sim.scenarios.base import (
     reject_unknown_keys,
     validate_harness_config,
 )
+from sim.scenarios.roads import with_connected_lanes
 from sim.scenarios.spec import ScenarioSpec
 from sim.scenarios.stock_ids import DEFAULT_TIME_LIMIT_S, check_supported, family, stock_group
 from sim.scenarios.vehicles import EgoVehicle
+from sim.scenarios.yielding import lane_path
 
 SPEED_LIMIT_FAMILIES = ("highway",)
 """Stock families whose road takes the ``speed_limit`` key (one limit on every lane)."""
+
+JUNCTION_FAMILIES = ("intersection",)
+"""Stock families whose route crosses an intersection's box (:func:`junction_zone`)."""
+
+SPAWNING_FAMILIES = ("intersection",)
+"""Stock families that spawn traffic in ``step`` (they take ``spawn_period_s``)."""
+
+YIELDING_FAMILIES = ("intersection",)
+"""Stock families whose traffic can be the project's junction traffic (``yielding_traffic``)."""
+
+JUNCTION_TRAFFIC = "sim.scenarios.yielding.IntersectionJunctionVehicle"
+"""The traffic class of ``yielding_traffic``."""
+
+STOCK_SPAWN_PERIOD_S = 1.0
+"""highway-env's default policy period [s], at which the spawning families try to spawn."""
 
 ACTION_TESTING_REWARDS = ("merge", "roundabout")
 """Families whose reward tests ``action in [0, 2]`` (a lane-change penalty for discrete
@@ -87,8 +124,12 @@ ACTION_CONFIG = {
 """The project's continuous action (the actuation map's ranges)."""
 
 
-def stock_spec(env_id: str, time_limit_s: float) -> ScenarioSpec:
-    """Return the :class:`ScenarioSpec` the harness scores a stock environment with."""
+def stock_spec(env_id: str, time_limit_s: float, priority_traffic: bool = False) -> ScenarioSpec:
+    """Return the :class:`ScenarioSpec` the harness scores a stock environment with.
+
+    ``priority_traffic``: the route crosses a junction where the ego gives way
+    (:func:`junction_zone`), so failures to yield are checked.
+    """
     entry = gym.registry[env_id].entry_point
     return ScenarioSpec(
         id=env_id,
@@ -96,7 +137,26 @@ def stock_spec(env_id: str, time_limit_s: float) -> ScenarioSpec:
         description=f"highway-env's own {env_id}, stock traffic and time limit",
         time_limit_s=float(time_limit_s),
         entry_point=str(entry),
+        priority_traffic=priority_traffic,
     )
+
+
+def junction_zone(env_id: str, route: Route) -> tuple[float, float] | None:
+    """Return the route's stretch across an intersection's box, or None.
+
+    highway-env's intersections name the box's inner nodes ``ir<k>`` (entries) and ``il<k>``
+    (exits), as the project's junctions do: the conflict zone is the route's lane from an
+    entry to an exit, where it crosses or joins the other approaches' lanes. Other families
+    have no zone (their priority rules are not lane priorities across a box).
+    """
+    if family(env_id) not in JUNCTION_FAMILIES:
+        return None
+    lanes = route.lane_indices
+    for k, index in enumerate(lanes):
+        if index[0].startswith("ir") and index[1].startswith("il"):
+            end = route.s_of_lane(lanes[k + 1], 0.0) if k + 1 < len(lanes) else route.length
+            return float(route.s_of_lane(index, 0.0)), float(end)
+    return None
 
 
 class StockEgo(EgoVehicle):
@@ -162,16 +222,23 @@ class StockAdapter:
     # ------------------------------------------------------------------ configuration
     @classmethod
     def default_config(cls) -> dict:
-        """Return the environment's defaults, plus ``arrival_runout_s`` and ``speed_limit``.
+        """Return the environment's defaults, plus the adapter's keys.
 
         ``arrival_runout_s`` is 0 on every stock environment; ``speed_limit`` (None) only
-        where the road takes one (:data:`SPEED_LIMIT_FAMILIES`).
+        where the road takes one (:data:`SPEED_LIMIT_FAMILIES`); ``spawn_period_s`` (1 s) only
+        where the environment spawns traffic as it steps (:data:`SPAWNING_FAMILIES`);
+        ``yielding_traffic`` (True) where the project's junction traffic can replace
+        highway-env's (:data:`YIELDING_FAMILIES`).
         """
         config = super().default_config()
         if cls.STOCK_ID:
             config["arrival_runout_s"] = 0.0
         if cls.STOCK_ID and family(cls.STOCK_ID) in SPEED_LIMIT_FAMILIES:
             config["speed_limit"] = None
+        if cls.STOCK_ID and family(cls.STOCK_ID) in SPAWNING_FAMILIES:
+            config["spawn_period_s"] = STOCK_SPAWN_PERIOD_S
+        if cls.STOCK_ID and family(cls.STOCK_ID) in YIELDING_FAMILIES:
+            config["yielding_traffic"] = True
         return config
 
     def configure(self, config: dict | None) -> None:
@@ -189,6 +256,15 @@ class StockAdapter:
         if self.config.get("speed_limit") is not None:
             check_config_number(
                 self.STOCK_ID, "speed_limit", self.config["speed_limit"], allow_zero=False
+            )
+        if not isinstance(self.config.get("yielding_traffic", False), bool):
+            raise ValueError(
+                f"yielding_traffic must be true or false for {self.STOCK_ID}, "
+                f"got {self.config['yielding_traffic']!r}"
+            )
+        if "spawn_period_s" in self.config:
+            check_config_number(
+                self.STOCK_ID, "spawn_period_s", self.config["spawn_period_s"], allow_zero=False
             )
 
     def define_spaces(self) -> None:
@@ -219,16 +295,45 @@ class StockAdapter:
                     for lane in lanes:
                         lane.speed_limit = float(limit)
 
+    def _make_road(self) -> None:
+        super()._make_road()
+        if self.config.get("yielding_traffic"):
+            # the junction traffic gives way on its own: highway-env's road rule is off
+            self.road = with_connected_lanes(
+                self.road, connected=bool(self.road.neighbour_vehicles_connected_lanes)
+            )
+            self.road.regulated = False
+
     def _reset(self) -> None:
         if family(self.STOCK_ID) in CLASS_MUTATING_FAMILIES:
-            traffic = self.config["other_vehicles_type"]
+            if self.config.get("yielding_traffic"):
+                self._stock_traffic = self.config["other_vehicles_type"]
+                traffic = JUNCTION_TRAFFIC
+            else:
+                traffic = getattr(self, "_stock_traffic", self.config["other_vehicles_type"])
             self.config["other_vehicles_type"] = private_traffic_class(traffic)
         super()._reset()
         self.route = route_for(self, self.STOCK_ID, self.time_limit_s)
-        self.scenario_spec = stock_spec(self.STOCK_ID, self.time_limit_s)
+        if self.config.get("yielding_traffic"):
+            self.vehicle.path = lane_path(self.road.network, self.route.lane_indices)
+        self.conflict_zone_s = junction_zone(self.STOCK_ID, self.route)
+        self.scenario_spec = stock_spec(
+            self.STOCK_ID, self.time_limit_s, priority_traffic=self.conflict_zone_s is not None
+        )
         self.termination = None
         self.env_return = 0.0
         self._arrived_at: float | None = None
+        self._stepping = False
+        self._next_spawn_s = float(self.config.get("spawn_period_s") or 0.0)
+
+    def _spawn_vehicle(self, *args, **kwargs):
+        # inside ``step``, the environment's spawn attempt runs once per ``spawn_period_s``
+        # (its set-up's spawns, outside ``step``, are its own)
+        if getattr(self, "_stepping", False):
+            if self.time < self._next_spawn_s - 1e-9:
+                return None
+            self._next_spawn_s += float(self.config["spawn_period_s"])
+        return super()._spawn_vehicle(*args, **kwargs)
 
     def _rewards(self, action):
         if family(self.STOCK_ID) in ACTION_TESTING_REWARDS and isinstance(action, np.ndarray):
@@ -247,7 +352,11 @@ class StockAdapter:
 
     def step(self, action):
         """Step the environment, clip traffic speeds at zero, and say why an episode ends."""
-        obs, reward, terminated, truncated, info = super().step(action)
+        self._stepping = True
+        try:
+            obs, reward, terminated, truncated, info = super().step(action)
+        finally:
+            self._stepping = False
         for vehicle in self.road.vehicles:
             if vehicle is not self.vehicle and vehicle.speed < 0.0:
                 vehicle.speed = 0.0

@@ -303,6 +303,7 @@ def test_stock_environments_are_collected_in_randomised_configurations(tmp_path)
     assert defaults.env_config(env_id, seed) == {"arrival_runout_s": ARRIVAL_RUNOUT_S}
     roundabout = CollectConfig(scenarios=("roundabout-v0",), seeds=(seed,))
     assert roundabout.env_config("roundabout-v0", seed)["duration"] == 25.0  # its 11 s is short
+    assert roundabout.env_config("intersection-v1", seed)["duration"] == 25.0  # and its 13 s
     assert CollectConfig.from_json(config.to_json()) == config
 
 
@@ -353,3 +354,30 @@ def test_samples_reach_the_goal_and_record_right_of_way(collection):
     assert (zone[:, 0] < zone[:, 1]).all() and (zone[:, 0] < 100.0).any()
     assert arrays["agent_priority"].any()  # the yield junction's priority streams
     assert not (arrays["agent_priority"] & ~arrays["agent_mask"]).any()
+
+
+def test_a_physical_command_is_applied_and_labelled_as_its_tuple():
+    """The expert's emergency brake is a physical command: recorded as a full brake, applied."""
+    from dynamics import ActuationMap
+    from hydranext.recorder import RecordingPolicy
+    from sim.policy import Policy, PolicyOutput
+    from sim.runner import Episode
+
+    class HardBrake(Policy):
+        name = "hard-brake"
+
+        def act(self, observation, context):
+            return PolicyOutput(accel=-5.0, wheel_angle=0.01, info={"emergency": "test"})
+
+    quiet = PerturbationConfig(burst_rate=0.0, start_probability=0.0)
+    recorder = RecordingPolicy(HardBrake(), quiet, seed=1)
+    episode = Episode(recorder, SCENARIO, 3)
+    for _ in range(3):
+        observation = episode.observe()
+        speed = float(observation.ego_state[3])
+        out = recorder.act(observation, episode.context)
+        assert out.control is None and out.accel == -5.0 and out.wheel_angle == 0.01
+        episode.apply(out, 0.0)
+        label = recorder.log.steps[-1].clean
+        budget = float(ActuationMap().wheel_angle_budget(np.array(speed)))
+        np.testing.assert_allclose(label, [1.0, 0.0, 0.01 / budget], atol=1e-12)

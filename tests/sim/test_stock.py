@@ -89,7 +89,7 @@ def test_the_intersection_keeps_its_traffic_parameters_to_itself():
 
     names = ("DISTANCE_WANTED", "COMFORT_ACC_MAX", "COMFORT_ACC_MIN")
     before = {name: getattr(IDMVehicle, name) for name in names}
-    env, core = _core("intersection-v1")
+    env, core = _core("intersection-v1", yielding_traffic=False)  # highway-env's traffic
     traffic = [v for v in core.road.vehicles if v is not core.ego]
     assert traffic and all(isinstance(v, IDMVehicle) for v in traffic)
     assert {type(v).__name__ for v in traffic} == {"IDMVehicle"}  # infractions name it
@@ -148,3 +148,74 @@ def test_speed_limit_key_sets_the_highway_and_its_traffic() -> None:
         make_env("merge-v0", speed_limit=20.0)  # the merge's road is built for its limits
     with pytest.raises(ValueError, match="speed_limit"):
         make_env("highway-v0", speed_limit=0.0)
+
+
+def _vehicles_after(env, seconds: float, policy_frequency: int) -> int:
+    env.reset(seed=4)
+    for _ in range(round(seconds * policy_frequency)):
+        env.unwrapped.vehicle.speed = 0.0  # the ego stands: the count is the spawns' alone
+        env.step(np.array([-1.0, 0.0]))
+    return len(env.unwrapped.road.vehicles)
+
+
+def test_the_intersection_spawns_at_its_own_rate_not_the_policy_rate(monkeypatch) -> None:
+    import gymnasium as gym
+    import highway_env  # noqa: F401  (registers the environments)
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    # highway-env's own intersection writes its IDM parameters on IDMVehicle: put them back
+    for name in ("DISTANCE_WANTED", "COMFORT_ACC_MAX", "COMFORT_ACC_MIN"):
+        monkeypatch.setattr(IDMVehicle, name, getattr(IDMVehicle, name))
+
+    stock_1hz = gym.make(
+        "intersection-v1", config={"policy_frequency": 1, "simulation_frequency": 10}
+    )
+    stock_10hz = gym.make(
+        "intersection-v1", config={"policy_frequency": 10, "simulation_frequency": 10}
+    )
+    expected = _vehicles_after(stock_1hz, 13.0, 1)
+    assert _vehicles_after(stock_10hz, 13.0, 10) > expected + 5  # the defect: ten tries a second
+    assert _vehicles_after(make_env("intersection-v1"), 13.0, 10) == expected
+    per_step = make_env("intersection-v1", spawn_period_s=0.1)
+    assert _vehicles_after(per_step, 13.0, 10) > expected + 5
+    assert "spawn_period_s" not in make_env("highway-v0").unwrapped.config
+    with pytest.raises(ValueError, match="spawn_period_s"):
+        make_env("intersection-v1", spawn_period_s=0.0)
+
+
+def _traffic_crashes_with_the_ego_parked(env, seed: int, steps: int) -> int:
+    env.reset(seed=seed)
+    core = env.unwrapped
+    for _ in range(steps):
+        core.vehicle.speed = 0.0
+        env.step(np.array([-1.0, 0.0]))
+    return sum(v.crashed for v in core.road.vehicles if v is not core.vehicle)
+
+
+def test_the_intersection_traffic_gives_way_on_its_own() -> None:
+    from sim.scenarios.yielding import IntersectionJunctionVehicle, LanePath
+
+    env, core = _core("intersection-v1")
+    traffic = [v for v in core.road.vehicles if v is not core.ego]
+    assert traffic and all(isinstance(v, IntersectionJunctionVehicle) for v in traffic)
+    assert core.road.regulated is False and isinstance(core.ego.path, LanePath)
+    # highway-env's own regulation: seed 0's traffic collides on its own within 9 s
+    stock = make_env("intersection-v1", yielding_traffic=False)
+    assert _traffic_crashes_with_the_ego_parked(stock, 0, 90) > 0
+    stock_traffic = stock.unwrapped.road.vehicles
+    assert not any(isinstance(v, IntersectionJunctionVehicle) for v in stock_traffic)
+    assert _traffic_crashes_with_the_ego_parked(env, 0, 90) == 0
+    with pytest.raises(ValueError, match="yielding_traffic"):
+        make_env("intersection-v1", yielding_traffic="yes")
+    assert "yielding_traffic" not in make_env("roundabout-v0").unwrapped.config
+
+
+def test_the_intersection_route_has_its_box_as_conflict_zone() -> None:
+    _, core = _core("intersection-v1")
+    route = core.route
+    turn, exit_lane = route.lane_indices[1], route.lane_indices[2]
+    assert turn[0].startswith("ir") and turn[1].startswith("il")
+    assert core.conflict_zone_s == (route.s_of_lane(turn, 0.0), route.s_of_lane(exit_lane, 0.0))
+    assert core.scenario_spec.priority_traffic
+    _, highway = _core("highway-v0")
+    assert highway.conflict_zone_s is None and not highway.scenario_spec.priority_traffic
