@@ -38,9 +38,10 @@ privileged policies what the project's scenarios give them, and changes as littl
   stock policy period, by default; 0.1 gives the old per-step rate at 10 Hz);
 - highway-env's intersection traffic gives way by ``RegulatedRoad``'s rule (a vehicle whose
   constant-speed prediction overlaps a higher-priority one's gets ``target_speed = 0`` for half
-  a second), which reacts late and releases early: with the ego parked 35 m before the box, its
-  traffic collided on its own in 18 and stood still inside the box for 5 s or more in 16 of 50
-  seeds (25 s each). With ``yielding_traffic`` (on by default) the traffic is the project's
+  a second), which reacts late and releases early: with the ego parked at its start, its
+  traffic collided on its own in 75 of 200 seeds (25 s each; 149 when spawning ten times a
+  second; ``hydranext survey traffic``). With ``yielding_traffic`` (on by default; none of
+  the 200 collided) the traffic is the project's
   junction traffic instead (:class:`~sim.scenarios.yielding.IntersectionJunctionVehicle`, the
   same intersection IDM parameters, with the path-aware give-way of the project's junctions;
   the road rule is off), and the ego carries its route as ``path`` so that the traffic sees
@@ -124,17 +125,24 @@ ACTION_CONFIG = {
 """The project's continuous action (the actuation map's ranges)."""
 
 
-def stock_spec(env_id: str, time_limit_s: float, priority_traffic: bool = False) -> ScenarioSpec:
+def stock_spec(
+    env_id: str,
+    time_limit_s: float,
+    priority_traffic: bool = False,
+    yielding_traffic: bool = False,
+) -> ScenarioSpec:
     """Return the :class:`ScenarioSpec` the harness scores a stock environment with.
 
     ``priority_traffic``: the route crosses a junction where the ego gives way
-    (:func:`junction_zone`), so failures to yield are checked.
+    (:func:`junction_zone`), so failures to yield are checked. ``yielding_traffic``: the
+    traffic is the project's junction traffic (said in the description).
     """
     entry = gym.registry[env_id].entry_point
+    traffic = "the project's give-way traffic" if yielding_traffic else "stock traffic"
     return ScenarioSpec(
         id=env_id,
         group=stock_group(env_id),
-        description=f"highway-env's own {env_id}, stock traffic and time limit",
+        description=f"highway-env's own {env_id}, {traffic}",
         time_limit_s=float(time_limit_s),
         entry_point=str(entry),
         priority_traffic=priority_traffic,
@@ -318,7 +326,10 @@ class StockAdapter:
             self.vehicle.path = lane_path(self.road.network, self.route.lane_indices)
         self.conflict_zone_s = junction_zone(self.STOCK_ID, self.route)
         self.scenario_spec = stock_spec(
-            self.STOCK_ID, self.time_limit_s, priority_traffic=self.conflict_zone_s is not None
+            self.STOCK_ID,
+            self.time_limit_s,
+            priority_traffic=self.conflict_zone_s is not None,
+            yielding_traffic=bool(self.config.get("yielding_traffic")),
         )
         self.termination = None
         self.env_return = 0.0
