@@ -314,11 +314,10 @@ class StockAdapter:
 
     def _reset(self) -> None:
         if family(self.STOCK_ID) in CLASS_MUTATING_FAMILIES:
-            if self.config.get("yielding_traffic"):
+            if not hasattr(self, "_stock_traffic"):  # the configured class, before any reset
                 self._stock_traffic = self.config["other_vehicles_type"]
-                traffic = JUNCTION_TRAFFIC
-            else:
-                traffic = getattr(self, "_stock_traffic", self.config["other_vehicles_type"])
+            yielding = self.config.get("yielding_traffic")
+            traffic = JUNCTION_TRAFFIC if yielding else self._stock_traffic
             self.config["other_vehicles_type"] = private_traffic_class(traffic)
         super()._reset()
         self.route = route_for(self, self.STOCK_ID, self.time_limit_s)

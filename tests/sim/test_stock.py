@@ -219,3 +219,16 @@ def test_the_intersection_route_has_its_box_as_conflict_zone() -> None:
     assert core.scenario_spec.priority_traffic
     _, highway = _core("highway-v0")
     assert highway.conflict_zone_s is None and not highway.scenario_spec.priority_traffic
+
+
+def test_the_intersection_traffic_can_be_switched_back_between_episodes() -> None:
+    from sim.scenarios.yielding import IntersectionJunctionVehicle
+
+    env = make_env("intersection-v1")
+    env.reset(seed=1)
+    env.reset(seed=1)  # a second episode with the project's traffic
+    env.unwrapped.configure({"yielding_traffic": False})
+    env.reset(seed=1)
+    traffic = [v for v in env.unwrapped.road.vehicles if v is not env.unwrapped.ego]
+    assert traffic and not any(isinstance(v, IntersectionJunctionVehicle) for v in traffic)
+    assert {type(v).__name__ for v in traffic} == {"IDMVehicle"}
