@@ -385,10 +385,7 @@ def _near_guard(
                 continue
             steers = sorted(config.escape_steers, key=lambda value: abs(value - control.steer))
             for steer in steers:
-                tries = [Control(1, 0.0, steer)]
-                if not control.brake:
-                    tries.insert(0, Control(0, control.throttle, steer))
-                for candidate in tries:
+                for candidate in _escape_tries(control, steer):
                     states, hit_escape, _ = check(candidate, actuation)
                     if hit_escape is None and on_lanes(states, *lanes, config.lane_half_width_m):
                         action = "braking" if candidate.brake else "holding the throttle"
@@ -399,6 +396,15 @@ def _near_guard(
     if not control.brake and config.brake_unavoidable and hit_stop == hit and ahead:
         return stop, f"guard: {when}; braking (unavoidable: a slower impact)"
     return control, None
+
+
+def _escape_tries(control: Control, steer: float) -> list[Control]:
+    """Return the escapes to try with ``steer``: holding the throttle, then braking.
+
+    Only braking when the held control brakes.
+    """
+    brake = Control(1, 0.0, steer)
+    return [brake] if control.brake else [Control(0, control.throttle, steer), brake]
 
 
 def _lane_change_escape(
@@ -417,10 +423,7 @@ def _lane_change_escape(
     if check is None:
         return None
     for target in neighbour_lanes(*lanes):
-        tries = [Control(1, 0.0, 0.0)]
-        if not control.brake:
-            tries.insert(0, Control(0, control.throttle, 0.0))
-        for candidate in tries:
+        for candidate in _escape_tries(control, 0.0):
             states, hit, _ = check(candidate, actuation, lateral_target=target)
             if hit is None and on_lanes(states, *lanes, config.lane_half_width_m):
                 steer = lane_change_steer(target, 0.0, float(speed), actuation.lateral_accel_ref)

@@ -225,6 +225,7 @@ class StockAdapter:
         self.conflict_zone_s: tuple[float, float] | None = None
         self.scenario_spec: ScenarioSpec | None = None
         self.env_return = 0.0
+        self._stepping = False  # inside ``step`` (the spawn clock runs only there)
         super().__init__(config=config, render_mode=render_mode)
 
     # ------------------------------------------------------------------ configuration
@@ -333,13 +334,12 @@ class StockAdapter:
         self.termination = None
         self.env_return = 0.0
         self._arrived_at: float | None = None
-        self._stepping = False
         self._next_spawn_s = float(self.config.get("spawn_period_s") or 0.0)
 
     def _spawn_vehicle(self, *args, **kwargs):
         # inside ``step``, the environment's spawn attempt runs once per ``spawn_period_s``
         # (its set-up's spawns, outside ``step``, are its own)
-        if getattr(self, "_stepping", False):
+        if self._stepping:
             if self.time < self._next_spawn_s - 1e-9:
                 return None
             self._next_spawn_s += float(self.config["spawn_period_s"])

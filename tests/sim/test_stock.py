@@ -183,28 +183,22 @@ def test_the_intersection_spawns_at_its_own_rate_not_the_policy_rate(monkeypatch
         make_env("intersection-v1", spawn_period_s=0.0)
 
 
-def _traffic_crashes_with_the_ego_parked(env, seed: int, steps: int) -> int:
-    env.reset(seed=seed)
-    core = env.unwrapped
-    for _ in range(steps):
-        core.vehicle.speed = 0.0
-        env.step(np.array([-1.0, 0.0]))
-    return sum(v.crashed for v in core.road.vehicles if v is not core.vehicle)
-
-
 def test_the_intersection_traffic_gives_way_on_its_own() -> None:
+    from hydranext.survey import parked_episode
     from sim.scenarios.yielding import IntersectionJunctionVehicle, LanePath
 
     env, core = _core("intersection-v1")
     traffic = [v for v in core.road.vehicles if v is not core.ego]
     assert traffic and all(isinstance(v, IntersectionJunctionVehicle) for v in traffic)
     assert core.road.regulated is False and isinstance(core.ego.path, LanePath)
-    # highway-env's own regulation: seed 0's traffic collides on its own within 9 s
     stock = make_env("intersection-v1", yielding_traffic=False)
-    assert _traffic_crashes_with_the_ego_parked(stock, 0, 90) > 0
+    stock.reset(seed=0)
     stock_traffic = stock.unwrapped.road.vehicles
     assert not any(isinstance(v, IntersectionJunctionVehicle) for v in stock_traffic)
-    assert _traffic_crashes_with_the_ego_parked(env, 0, 90) == 0
+    # the survey's parked ego: with highway-env's regulation seed 0's traffic collides within 9 s
+    stock_run = parked_episode("intersection-v1", 0, {"yielding_traffic": False, "duration": 9})
+    assert stock_run["traffic_collision"] and not stock_run["ego_hit"]
+    assert not parked_episode("intersection-v1", 0, {"duration": 9})["traffic_collision"]
     with pytest.raises(ValueError, match="yielding_traffic"):
         make_env("intersection-v1", yielding_traffic="yes")
     assert "yielding_traffic" not in make_env("roundabout-v0").unwrapped.config
